@@ -1,0 +1,1 @@
+"""Subcommands of the ``hndr`` CLI, one module per group."""

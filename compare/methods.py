@@ -1,0 +1,83 @@
+"""Registry of depth methods under the common contract of
+:mod:`hndr_classic.result`: ``run(bundle, RefineRequest) -> DepthResult``.
+
+Methods are imported lazily so that a missing optional dependency (PyTorch for
+``neural``) only disables that method, with a reason the user can act on.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Callable
+
+from hndr_classic.errors import HndrError
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A depth method.
+
+    Attributes
+    ----------
+    name : str
+        CLI name (``--method NAME``).
+    target : str
+        ``"module:function"`` of the run function.
+    description : str
+    requires : tuple of str
+        Importable modules the method needs (checked before running).
+    """
+
+    name: str
+    target: str
+    description: str
+    requires: tuple[str, ...] = ()
+
+    def unavailable_reason(self) -> str | None:
+        """``None`` if the method can run here, else why not."""
+        for mod in self.requires:
+            try:
+                importlib.import_module(mod)
+            except ImportError:
+                return f"needs the '{mod}' package (pip install 'hndr[neural]')"
+        module = self.target.split(":")[0]
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name and module.startswith(exc.name):
+                return f"not built in this checkout ({module} missing)"
+            raise
+        return None
+
+    def load(self) -> Callable:
+        reason = self.unavailable_reason()
+        if reason:
+            raise HndrError(f"method '{self.name}' is unavailable: {reason}")
+        module, func = self.target.split(":")
+        return getattr(importlib.import_module(module), func)
+
+
+METHODS: dict[str, MethodSpec] = {
+    spec.name: spec
+    for spec in [
+        MethodSpec("zavg", "hndr_classic.lidar:refine_zavg",
+                   "LiDAR baseline: all phone depth maps reprojected, averaged, upsampled"),
+        MethodSpec("classic", "hndr_classic.explicit.api:refine_classic",
+                   "explicit depth-offset + confidence fields, regularised least squares"),
+        MethodSpec("neural", "hndr_neural.api:refine_neural",
+                   "the paper's implicit coordinate MLP (PyTorch)", requires=("torch",)),
+    ]
+}
+
+
+def get_method(name: str) -> MethodSpec:
+    """Look up a method by name, with a clear error listing the known ones."""
+    if name not in METHODS:
+        raise HndrError(f"method: unknown '{name}' (choose from {', '.join(METHODS)})")
+    return METHODS[name]
+
+
+def available_methods() -> dict[str, str | None]:
+    """Every method name mapped to ``None`` (available) or the reason it is not."""
+    return {name: spec.unavailable_reason() for name, spec in METHODS.items()}

@@ -1,0 +1,407 @@
+"""Loading and validating HNDR bundles (``frame_bundle.npz`` and ``info_bundle.npz``).
+
+:func:`load_bundle` validates everything that is cheap up front (keys, shapes and
+dtypes from the ``.npy`` headers, every pose and intrinsic matrix, every depth map)
+and keeps images on disk: :meth:`Bundle.image` reads one uint8 frame at a time, so a
+1 GB bundle can be inspected in a few tens of MB.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hndr_classic.bundle.npz import NpzReader
+from hndr_classic.errors import BundleError, HndrError
+from hndr_classic.geometry.camera import (
+    depth_grid_intrinsics,
+    opencv_from_arkit,
+    portrait_intrinsics,
+)
+from hndr_classic.geometry.pose import check_rigid, invert_rigid, relative_pose
+
+INFO_KEYS = ("timestamp", "euler_angles", "world_pose", "intrinsics", "world_to_camera")
+
+
+class DepthMaskedWarning(UserWarning):
+    """Some phone-depth pixels were NaN, infinite or non-positive and were masked."""
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    """Metadata of one frame, as stored in ``info_i``.
+
+    Attributes
+    ----------
+    timestamp : float
+        Seconds since frame 0.
+    euler_angles : (3,) float64 array
+    world_pose : (4, 4) float64 array
+        ARKit camera-to-world in landscape sensor axes (not used for geometry).
+    intrinsics : (3, 3) float64 array
+        ARKit landscape intrinsics, scaled to the stored image size.
+    world_to_camera : (4, 4) float64 array
+        ARKit view matrix, portrait camera with y up and z backwards.
+    """
+
+    timestamp: float
+    euler_angles: np.ndarray
+    world_pose: np.ndarray
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {
+            "timestamp": float(self.timestamp),
+            "euler_angles": np.asarray(self.euler_angles, dtype=np.float32),
+            "world_pose": np.asarray(self.world_pose, dtype=np.float32),
+            "intrinsics": np.asarray(self.intrinsics, dtype=np.float32),
+            "world_to_camera": np.asarray(self.world_to_camera, dtype=np.float32),
+        }
+
+
+def _as_matrix(value, shape, key, field) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BundleError(f"{key}: '{field}' is not numeric") from None
+    if arr.shape != shape:
+        raise BundleError(f"{key}: '{field}' has shape {arr.shape}, expected {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise BundleError(f"{key}: '{field}' contains non-finite values")
+    return arr
+
+
+def parse_info(obj: object, key: str) -> FrameInfo:
+    """Validate an unpickled ``info_i`` dict and convert it to :class:`FrameInfo`.
+
+    Raises
+    ------
+    BundleError
+        On missing fields, wrong shapes, non-finite values, a non-rigid or singular
+        pose, or non-positive focal lengths.
+    """
+    if not isinstance(obj, dict):
+        raise BundleError(f"{key}: expected a dict, got {type(obj).__name__}")
+    missing = [k for k in INFO_KEYS if k not in obj]
+    if missing:
+        raise BundleError(f"{key}: missing field(s) {', '.join(missing)}")
+    try:
+        timestamp = float(np.asarray(obj["timestamp"]).reshape(()))
+    except (TypeError, ValueError):
+        raise BundleError(f"{key}: 'timestamp' is not a number") from None
+    if not np.isfinite(timestamp):
+        raise BundleError(f"{key}: 'timestamp' is not finite")
+    euler = _as_matrix(obj["euler_angles"], (3,), key, "euler_angles")
+    world_pose = _as_matrix(obj["world_pose"], (4, 4), key, "world_pose")
+    K = _as_matrix(obj["intrinsics"], (3, 3), key, "intrinsics")
+    w2c = _as_matrix(obj["world_to_camera"], (4, 4), key, "world_to_camera")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise BundleError(f"{key}: 'intrinsics' has non-positive focal length")
+    try:
+        check_rigid(w2c, f"{key}: 'world_to_camera'")
+    except HndrError as exc:
+        raise BundleError(str(exc)) from None
+    return FrameInfo(timestamp, euler, world_pose, K, w2c)
+
+
+class Bundle:
+    """A validated hand-shake bundle with lazily loaded images.
+
+    Use :func:`load_bundle` to create one.
+
+    Attributes
+    ----------
+    path : Path
+    num_frames : int
+    has_images : bool
+        False for pose-only ``info_bundle.npz`` files.
+    image_shape : (H, W) or None
+    depth_shape : (h, w) or None
+    infos : list of FrameInfo
+    K : (N, 3, 3) float64
+        Exact portrait OpenCV intrinsics of each frame's image.
+    T_cam_from_world : (N, 4, 4) float64
+        OpenCV world-to-camera poses (``diag(1,-1,-1,1) @ world_to_camera``).
+    depths : (N, h, w) float32 or None
+        Phone depth, metres; invalid pixels are NaN.
+    confs : (N, h, w) uint8 or None
+    gt_depth : (H, W) float32 or None
+    gt_T_cam_from_world : (N, 4, 4) float64 or None
+    scene_name : str or None
+    masked_depth_pixels : int
+        How many depth pixels were masked on load.
+    """
+
+    def __init__(self, reader: NpzReader, num_frames: int, infos: list[FrameInfo]):
+        self._reader = reader
+        self.path = reader.path
+        self.num_frames = num_frames
+        self.infos = infos
+        self.has_images = "img_0" in reader
+        self.image_shape: tuple[int, int] | None = None
+        self.depth_shape: tuple[int, int] | None = None
+        self.depths = None
+        self.confs = None
+        self.gt_depth = None
+        self.gt_T_cam_from_world = None
+        self.scene_name = None
+        self.masked_depth_pixels = 0
+        self.T_cam_from_world = np.stack(
+            [opencv_from_arkit(info.world_to_camera) for info in infos]
+        )
+        self.timestamps = np.array([info.timestamp for info in infos])
+        self.K = None
+
+    # ------------------------------------------------------------------ access
+    def image(self, i: int) -> np.ndarray:
+        """RGB image of frame ``i``.
+
+        Returns
+        -------
+        image : (H, W, 3) uint8 array
+        """
+        if not self.has_images:
+            raise BundleError(f"{self.path.name}: pose-only bundle has no images")
+        self._check_index(i)
+        img = self._reader.array(f"img_{i}")
+        if img.shape != (*self.image_shape, 3) or img.dtype != np.uint8:
+            raise BundleError(
+                f"img_{i}: expected uint8 {(*self.image_shape, 3)}, got {img.dtype} {img.shape}"
+            )
+        return img
+
+    def _check_index(self, i: int) -> None:
+        if not 0 <= int(i) < self.num_frames:
+            raise IndexError(f"frame {i} out of range 0..{self.num_frames - 1}")
+
+    def T_qry_from_ref(self, i: int, ref: int = 0) -> np.ndarray:
+        """Relative pose mapping reference-camera points into frame ``i``.
+
+        Returns
+        -------
+        T_qry_from_ref : (4, 4) float64 array
+        """
+        self._check_index(i)
+        return relative_pose(self.T_cam_from_world[i], self.T_cam_from_world[ref])
+
+    def K_depth(self, i: int) -> np.ndarray:
+        """Portrait intrinsics of frame ``i``'s depth grid, (3, 3)."""
+        return depth_grid_intrinsics(self.K[i], self.image_shape, self.depth_shape)
+
+    def camera_centres_ref(self, ref: int = 0) -> np.ndarray:
+        """Camera centres of all frames in the reference camera frame, (N, 3) metres."""
+        T_ref_from_qry = invert_rigid(
+            relative_pose(self.T_cam_from_world, self.T_cam_from_world[ref])
+        )
+        return T_ref_from_qry[:, :3, 3]
+
+    def baselines_m(self, ref: int = 0) -> np.ndarray:
+        """Distance of every camera centre from the reference one, (N,) metres."""
+        return np.linalg.norm(self.camera_centres_ref(ref), axis=-1)
+
+    def rotations_deg(self, ref: int = 0) -> np.ndarray:
+        """Rotation angle of every frame relative to the reference, (N,) degrees."""
+        from hndr_classic.geometry.pose import rotation_angle_deg
+
+        T = relative_pose(self.T_cam_from_world, self.T_cam_from_world[ref])
+        return rotation_angle_deg(T[:, :3, :3])
+
+    def close(self) -> None:
+        self._reader.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self) -> str:
+        kind = "frame" if self.has_images else "pose-only"
+        return (
+            f"Bundle({self.path.name!r}, {kind}, num_frames={self.num_frames}, "
+            f"image_shape={self.image_shape}, depth_shape={self.depth_shape})"
+        )
+
+
+def _check_header(reader: NpzReader, key: str, dtype, shape=None, ndim=None):
+    hdr = reader.header(key)
+    if hdr.dtype != np.dtype(dtype):
+        raise BundleError(f"{key}: expected dtype {np.dtype(dtype)}, got {hdr.dtype}")
+    if shape is not None and hdr.shape != tuple(shape):
+        raise BundleError(f"{key}: expected shape {tuple(shape)}, got {hdr.shape}")
+    if ndim is not None and len(hdr.shape) != ndim:
+        raise BundleError(f"{key}: expected {ndim}-d array, got shape {hdr.shape}")
+    return hdr
+
+
+def load_bundle(path, *, warn: bool = True) -> Bundle:
+    """Open and validate a frame bundle or a pose-only bundle.
+
+    Parameters
+    ----------
+    path : path-like
+        ``frame_bundle.npz`` (images, depth, confidence, info) or the app's pose-only
+        ``info_bundle.npz`` (info only).
+    warn : bool
+        Emit a :class:`DepthMaskedWarning` when depth pixels are masked.
+
+    Returns
+    -------
+    bundle : Bundle
+
+    Raises
+    ------
+    BundleError
+        With a one-line message naming the key and the problem, for: a missing,
+        truncated or non-zip file; missing keys; wrong shapes or dtypes; a crafted
+        pickle; a non-rigid or singular pose; a ``num_frames`` mismatch; a frame
+        without any valid depth.
+    """
+    reader = NpzReader(path)
+    try:
+        return _load(reader, warn)
+    except BaseException:
+        reader.close()
+        raise
+
+
+def _load(reader: NpzReader, warn: bool) -> Bundle:
+    name = reader.path.name
+    if "num_frames" not in reader:
+        raise BundleError(f"num_frames: missing from {name}")
+    nf = reader.array("num_frames")
+    if nf.shape not in ((), (1,)) or not np.issubdtype(nf.dtype, np.integer):
+        raise BundleError(f"num_frames: expected a 0-d integer, got {nf.dtype} {nf.shape}")
+    num_frames = int(nf.reshape(()))
+    if num_frames < 1:
+        raise BundleError(f"num_frames: must be at least 1, got {num_frames}")
+    n_info = sum(1 for k in reader.keys() if k.startswith("info_"))
+    if n_info != num_frames:
+        raise BundleError(
+            f"num_frames: says {num_frames} but the file holds {n_info} info_i entries"
+        )
+    infos = []
+    for i in range(num_frames):
+        key = f"info_{i}"
+        if key not in reader:
+            raise BundleError(f"{key}: missing from {name}")
+        infos.append(parse_info(reader.pickled_object(key), key))
+    bundle = Bundle(reader, num_frames, infos)
+    if not bundle.has_images:
+        if any(k.startswith(("depth_", "conf_")) for k in reader.keys()):
+            raise BundleError("img_0: missing, but the file has depth/conf keys")
+        return bundle
+
+    # Images: shapes and dtypes from headers only.
+    hdr0 = _check_header(reader, "img_0", np.uint8, ndim=3)
+    if hdr0.shape[2] != 3:
+        raise BundleError(f"img_0: expected 3 colour channels, got shape {hdr0.shape}")
+    image_shape = hdr0.shape[:2]
+    dhdr0 = _check_header(reader, "depth_0", np.float32, ndim=2)
+    depth_shape = dhdr0.shape
+    for i in range(num_frames):
+        for key in (f"img_{i}", f"depth_{i}", f"conf_{i}"):
+            if key not in reader:
+                raise BundleError(f"{key}: missing from {name}")
+        _check_header(reader, f"img_{i}", np.uint8, shape=(*image_shape, 3))
+        _check_header(reader, f"depth_{i}", np.float32, shape=depth_shape)
+        _check_header(reader, f"conf_{i}", np.uint8, shape=depth_shape)
+    extra_img = [k for k in reader.keys() if k.startswith("img_") and k[4:].isdigit()
+                 and int(k[4:]) >= num_frames]
+    if extra_img:
+        raise BundleError(
+            f"num_frames: says {num_frames} but the file also holds {extra_img[0]}"
+        )
+    H, W = image_shape
+    h, w = depth_shape
+    if abs(H / h - W / w) > 1e-9:
+        raise BundleError(
+            f"depth_0: shape {depth_shape} does not share the image's aspect ratio {image_shape}"
+        )
+    bundle.image_shape = (H, W)
+    bundle.depth_shape = (h, w)
+    bundle.K = np.stack([portrait_intrinsics(info.intrinsics, W) for info in infos])
+
+    depths = np.empty((num_frames, h, w), dtype=np.float32)
+    confs = np.empty((num_frames, h, w), dtype=np.uint8)
+    masked = 0
+    masked_frames = 0
+    for i in range(num_frames):
+        d = reader.array(f"depth_{i}").astype(np.float32, copy=True)
+        bad = ~np.isfinite(d) | (d <= 0)
+        nbad = int(bad.sum())
+        if nbad == d.size:
+            raise BundleError(f"depth_{i}: no valid depth value (all NaN, inf or <= 0)")
+        if nbad:
+            d[bad] = np.nan
+            masked += nbad
+            masked_frames += 1
+        depths[i] = d
+        confs[i] = reader.array(f"conf_{i}")
+    bundle.depths = depths
+    bundle.confs = confs
+    bundle.masked_depth_pixels = masked
+    if masked and warn:
+        warnings.warn(
+            f"{name}: masked {masked} invalid phone-depth pixel(s) (NaN, inf or <= 0) "
+            f"in {masked_frames} frame(s)",
+            DepthMaskedWarning,
+            stacklevel=3,
+        )
+
+    # Optional ground-truth extension keys.
+    if "gt_depth" in reader:
+        _check_header(reader, "gt_depth", np.float32, shape=image_shape)
+        gt = reader.array("gt_depth").copy()
+        gt[~np.isfinite(gt) | (gt <= 0)] = np.nan
+        bundle.gt_depth = gt
+    if "gt_world_to_camera" in reader:
+        hdr = reader.header("gt_world_to_camera")
+        if hdr.shape != (num_frames, 4, 4) or hdr.dtype.kind != "f":
+            raise BundleError(
+                f"gt_world_to_camera: expected float (N={num_frames}, 4, 4), "
+                f"got {hdr.dtype} {hdr.shape}"
+            )
+        gt_w2c = reader.array("gt_world_to_camera").astype(np.float64)
+        for i in range(num_frames):
+            try:
+                check_rigid(gt_w2c[i], f"gt_world_to_camera[{i}]")
+            except HndrError as exc:
+                raise BundleError(str(exc)) from None
+        bundle.gt_T_cam_from_world = opencv_from_arkit(gt_w2c)
+    if "scene_name" in reader:
+        sn = reader.array("scene_name")
+        if sn.dtype.kind not in "US" or sn.shape != ():
+            raise BundleError(f"scene_name: expected a 0-d string, got {sn.dtype} {sn.shape}")
+        bundle.scene_name = str(sn.item() if sn.dtype.kind == "U" else sn.item().decode())
+    return bundle
+
+
+def require_parallax(bundle: Bundle, frames=None, min_baseline_mm: float = 0.05) -> float:
+    """Refuse bundles whose query frames have (almost) no baseline.
+
+    Photometric refinement needs parallax: with all camera centres within
+    ``min_baseline_mm`` of the reference, depth is unobservable from the images.
+
+    Returns
+    -------
+    max_baseline_mm : float
+
+    Raises
+    ------
+    BundleError
+    """
+    b = bundle.baselines_m() * 1000.0
+    if frames is not None:
+        b = b[[i for i in frames if i != 0]] if len(frames) else b[:0]
+    best = float(b.max()) if b.size else 0.0
+    if best < min_baseline_mm:
+        raise BundleError(
+            f"world_to_camera: zero baseline (largest camera move {best:.4f} mm < "
+            f"{min_baseline_mm} mm): no parallax to refine depth from"
+        )
+    return best

@@ -1,0 +1,252 @@
+"""The LiDAR baseline ``Z_avg`` of the paper: reproject every frame's phone depth
+into the reference view, average, fill holes, and bilinearly upsample to image
+resolution.
+
+Only the (small) depth maps and poses are touched, never the images, so ``Z_avg``
+of a full 1 GB bundle needs a few tens of MB.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from hndr_classic.bundle.reader import Bundle
+from hndr_classic.errors import HndrError
+from hndr_classic.geometry.pose import invert_rigid
+from hndr_classic.geometry.projection import pixel_grid, project, transform_points, unproject
+from hndr_classic.result import DepthResult, RefineRequest
+
+
+def select_frames(bundle: Bundle, frames=None, include_ref: bool = False) -> list[int]:
+    """Validate a frame subset.
+
+    Parameters
+    ----------
+    bundle : Bundle
+    frames : sequence of int, optional
+        ``None`` means every frame.
+    include_ref : bool
+        Keep frame 0 in the returned list (``Z_avg`` uses it; the photometric terms
+        compare against it and drop it).
+
+    Returns
+    -------
+    frames : list of int
+        Sorted, unique.
+    """
+    if frames is None:
+        out = list(range(bundle.num_frames))
+    else:
+        out = sorted({int(i) for i in frames})
+        bad = [i for i in out if not 0 <= i < bundle.num_frames]
+        if bad:
+            raise HndrError(
+                f"frames: {bad[0]} is out of range 0..{bundle.num_frames - 1}"
+            )
+    if not include_ref:
+        out = [i for i in out if i != 0]
+    if not out:
+        raise HndrError("frames: no query frame selected")
+    return out
+
+
+def parse_frame_spec(spec: str | None, num_frames: int) -> list[int] | None:
+    """Parse a CLI frame selection.
+
+    ``"all"`` or ``None`` -> ``None``; ``"stride:4"`` -> every 4th frame;
+    ``"0:60"`` -> a range; ``"1,5,9"`` -> a list.
+    """
+    if spec is None or spec == "all":
+        return None
+    try:
+        if spec.startswith("stride:"):
+            k = int(spec.split(":", 1)[1])
+            if k < 1:
+                raise ValueError
+            return list(range(0, num_frames, k))
+        if ":" in spec:
+            a, b = spec.split(":", 1)
+            return list(range(int(a or 0), int(b or num_frames)))
+        return [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise HndrError(
+            f"frames: cannot parse {spec!r} (use 'all', 'stride:K', 'A:B' or '1,2,3')"
+        ) from None
+
+
+def reproject_depth_to_ref(bundle: Bundle, i: int, ref: int = 0):
+    """Move frame ``i``'s phone depth points into the reference depth grid.
+
+    Returns
+    -------
+    pixels_ref : (M, 2) float64 array
+        Continuous coordinates in the reference *depth* grid.
+    depth_ref : (M,) float64 array
+        z of each point in the reference camera.
+    """
+    depth = bundle.depths[i]
+    valid = np.isfinite(depth)
+    pix = pixel_grid(depth.shape)[valid]
+    points_qry = unproject(pix, depth[valid].astype(np.float64), bundle.K_depth(i))
+    T_ref_from_qry = invert_rigid(bundle.T_qry_from_ref(i, ref))
+    points_ref = transform_points(T_ref_from_qry, points_qry)
+    return project(points_ref, bundle.K_depth(ref)), points_ref[:, 2]
+
+
+def splat_bilinear(
+    pixels: np.ndarray, values: np.ndarray, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Accumulate values at continuous coordinates with bilinear weights.
+
+    Parameters
+    ----------
+    pixels : (M, 2) array
+    values : (M,) array
+    shape : (h, w)
+
+    Returns
+    -------
+    weighted_sum, weight : (h, w) float64 arrays
+    """
+    h, w = shape
+    ok = np.all(np.isfinite(pixels), axis=1) & np.isfinite(values)
+    u, v, z = pixels[ok, 0], pixels[ok, 1], values[ok]
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    fu, fv = u - u0, v - v0
+    acc = np.zeros(h * w)
+    wgt = np.zeros(h * w)
+    for du, dv, wt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
+                       (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+        uu, vv = u0 + du, v0 + dv
+        inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+        idx = vv[inside] * w + uu[inside]
+        acc += np.bincount(idx, weights=wt[inside] * z[inside], minlength=h * w)
+        wgt += np.bincount(idx, weights=wt[inside], minlength=h * w)
+    return acc.reshape(h, w), wgt.reshape(h, w)
+
+
+def fill_holes_nearest(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Replace invalid pixels by the nearest valid one (Euclidean).
+
+    Parameters
+    ----------
+    depth : (h, w) array
+    valid : (h, w) bool array
+
+    Returns
+    -------
+    filled : (h, w) array
+    """
+    if valid.all():
+        return depth
+    if not valid.any():
+        raise HndrError("depth: nothing valid to fill holes from")
+    _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
+    return depth[iy, ix]
+
+
+def upsample_depth(depth_lowres: np.ndarray, image_shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear upsampling with the depth-grid pixel alignment of bundle-format.md.
+
+    ``cv2.resize`` with ``INTER_LINEAR`` maps output pixel ``x`` to
+    ``(x + 0.5) / s - 0.5``, exactly the documented centre of depth pixels.
+
+    Parameters
+    ----------
+    depth_lowres : (h, w) array
+    image_shape : (H, W)
+
+    Returns
+    -------
+    depth : (H, W) float32 array
+    """
+    H, W = image_shape
+    return cv2.resize(
+        np.asarray(depth_lowres, dtype=np.float32), (W, H), interpolation=cv2.INTER_LINEAR
+    )
+
+
+def z_avg_lowres(bundle: Bundle, frames=None, ref: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Average of all frames' phone depth reprojected into the reference depth grid.
+
+    Parameters
+    ----------
+    bundle : Bundle
+    frames : sequence of int, optional
+        Frames to average (default all, the reference included).
+    ref : int
+
+    Returns
+    -------
+    depth_lowres : (h, w) float32 array
+        Holes (no reprojected point) filled with the nearest valid value.
+    coverage : (h, w) float32 array
+        Summed splat weight divided by the number of frames, clipped to [0, 1].
+    """
+    if not bundle.has_images:
+        raise HndrError(f"{bundle.path.name}: pose-only bundle has no depth maps")
+    idx = select_frames(bundle, frames, include_ref=True)
+    acc = np.zeros(bundle.depth_shape)
+    wgt = np.zeros(bundle.depth_shape)
+    for i in idx:
+        pix, z = reproject_depth_to_ref(bundle, i, ref)
+        a, w = splat_bilinear(pix, z, bundle.depth_shape)
+        acc += a
+        wgt += w
+    valid = wgt > 0.1
+    mean = np.where(valid, acc / np.maximum(wgt, 1e-12), np.nan)
+    filled = fill_holes_nearest(mean, valid)
+    coverage = np.clip(wgt / len(idx), 0.0, 1.0)
+    return filled.astype(np.float32), coverage.astype(np.float32)
+
+
+def z_avg(bundle: Bundle, frames=None, ref: int = 0) -> np.ndarray:
+    """The paper's LiDAR baseline at image resolution.
+
+    Parameters
+    ----------
+    bundle : Bundle
+    frames : sequence of int, optional
+    ref : int
+
+    Returns
+    -------
+    depth : (H, W) float32 array
+        Metres, camera z of the reference frame.
+    """
+    low, _ = z_avg_lowres(bundle, frames, ref)
+    return upsample_depth(low, bundle.image_shape)
+
+
+def single_frame_depth(bundle: Bundle, i: int = 0) -> np.ndarray:
+    """One frame's phone depth, holes filled, upsampled to image resolution.
+
+    Returns
+    -------
+    depth : (H, W) float32 array
+    """
+    d = bundle.depths[i]
+    filled = fill_holes_nearest(d, np.isfinite(d))
+    return upsample_depth(filled, bundle.image_shape)
+
+
+def refine_zavg(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:
+    """``Z_avg`` under the common method contract.
+
+    Confidence is the reprojection coverage (how many frames landed on each depth
+    pixel, as a fraction), upsampled.
+    """
+    request = request or RefineRequest()
+    t0 = time.perf_counter()
+    frames = None if request.frames is None else sorted(set(request.frames) | {0})
+    low, coverage = z_avg_lowres(bundle, frames)
+    depth = upsample_depth(low, bundle.image_shape)
+    conf = upsample_depth(coverage, bundle.image_shape)
+    runtime = time.perf_counter() - t0
+    n = len(select_frames(bundle, frames, include_ref=True))
+    return DepthResult(depth, conf, "zavg", runtime, config={"frames_used": n})

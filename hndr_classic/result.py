@@ -1,0 +1,138 @@
+"""The common output contract of every depth method, and its file format.
+
+Every method (``zavg``, ``classic``, ``neural``) takes a :class:`~hndr_classic.bundle.Bundle`
+and a :class:`RefineRequest` and returns a :class:`DepthResult`; ``hndr refine``
+writes it as an ``.npz`` with the keys ``depth``, ``confidence``, ``method``,
+``runtime_s`` (plus ``config`` as a JSON string).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hndr_classic.atomic import write_npz
+from hndr_classic.bundle.npz import NpzReader
+from hndr_classic.errors import HndrError
+
+
+@dataclass
+class RefineRequest:
+    """What the caller asks of a method, independent of the method's own config.
+
+    Attributes
+    ----------
+    frames : list of int, optional
+        Query frames to use (frame 0 is always the reference); ``None`` = all.
+    config_path : str, optional
+        A JSON file with the method's config fields.
+    preset : str, optional
+        A named config preset of the method (e.g. ``"paper"``, ``"quick"``).
+    overrides : dict
+        Config fields to override (used by ablations), applied last.
+    device : str, optional
+        ``"cpu"``/``"cuda"`` for methods that care.
+    seed : int
+    resume : bool
+        Continue from a checkpoint in ``work_dir`` where the method supports it.
+    work_dir : str, optional
+        Folder for checkpoints and logs.
+    progress : bool
+        Show progress bars.
+    """
+
+    frames: list[int] | None = None
+    config_path: str | None = None
+    preset: str | None = None
+    overrides: dict = field(default_factory=dict)
+    device: str | None = None
+    seed: int = 0
+    resume: bool = False
+    work_dir: str | None = None
+    progress: bool = True
+
+
+@dataclass
+class DepthResult:
+    """A refined reference depth map and how it was made.
+
+    Attributes
+    ----------
+    depth : (H, W) float32 array
+        Depth of frame 0 at image resolution, metres (camera z).
+    confidence : (H, W) float32 array
+        In ``[0, 1]``.
+    method : str
+    runtime_s : float
+        Wall time of the method, excluding bundle loading.
+    config : dict
+        JSON-serialisable config actually used.
+    extras : dict
+        Optional additional per-pixel maps (name -> (H, W) array) or scalars.
+    """
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    method: str
+    runtime_s: float
+    config: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.depth = np.asarray(self.depth, dtype=np.float32)
+        self.confidence = np.clip(np.asarray(self.confidence, dtype=np.float32), 0.0, 1.0)
+        if self.depth.ndim != 2:
+            raise HndrError(f"depth: expected (H, W), got {self.depth.shape}")
+        if self.confidence.shape != self.depth.shape:
+            raise HndrError(
+                f"confidence: shape {self.confidence.shape} != depth shape {self.depth.shape}"
+            )
+
+
+def save_result(path, result: DepthResult) -> None:
+    """Write a :class:`DepthResult` atomically as ``.npz``."""
+    write_npz(
+        path,
+        depth=result.depth,
+        confidence=result.confidence,
+        method=np.array(result.method),
+        runtime_s=np.array(float(result.runtime_s)),
+        config=np.array(json.dumps(result.config, default=str)),
+    )
+
+
+def load_depth_file(path) -> np.ndarray:
+    """Load a depth map from an ``.npy`` array or a ``refine`` output ``.npz``.
+
+    Never unpickles.
+
+    Returns
+    -------
+    depth : (H, W) float32 array
+
+    Raises
+    ------
+    HndrError
+        If the file is missing, unreadable, or holds no 2-D ``depth``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise HndrError(f"{path}: file not found")
+    if path.suffix == ".npz":
+        with NpzReader(path) as r:
+            if "depth" not in r:
+                raise HndrError(f"depth: missing from {path.name}")
+            depth = r.array("depth")
+    else:
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except ValueError as exc:
+            raise HndrError(f"{path}: not a plain numeric .npy array ({exc})") from None
+        except Exception as exc:
+            raise HndrError(f"{path}: cannot read ({exc})") from None
+    if depth.ndim != 2 or depth.dtype.kind not in "fiu":
+        raise HndrError(f"depth: expected a 2-D numeric array, got {depth.dtype} {depth.shape}")
+    return depth.astype(np.float32)

@@ -179,12 +179,11 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     rotvec : (..., 3) float64 array
     """
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
     v = np.stack(
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
         axis=-1,
     )
+    theta = _rotation_angle_rad(R)
     s = np.sin(theta)
     small = s < 1e-8
     scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, s)))
@@ -202,9 +201,24 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     -------
     angle_deg : (...) float64 array
     """
-    R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
+    return np.degrees(_rotation_angle_rad(np.asarray(R, dtype=np.float64)))
+
+
+def _rotation_angle_rad(R: np.ndarray) -> np.ndarray:
+    """Rotation angle from ``atan2(|axial part|, (tr R - 1) / 2)``.
+
+    ``arccos((tr R - 1) / 2)`` loses all precision for the sub-0.1 degree rotations
+    of hand shake (its slope is infinite at 1): with float32-stored ARKit poses it
+    is off by up to ~0.02 degree. ``sin(theta) = |axial part of R| / 2`` is
+    first-order accurate there.
+    """
+    v = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )
+    sin = 0.5 * np.linalg.norm(v, axis=-1)
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(sin, cos)
 
 
 def small_angle_pose(rotvec: np.ndarray, translation: np.ndarray) -> np.ndarray:

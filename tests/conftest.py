@@ -196,7 +196,7 @@ def render_scene(
             gt_depth = to_portrait(z_l).astype(np.float32)
         rgb_l = rgb_l + image_noise * rng.standard_normal(rgb_l.shape)
         img = to_portrait(np.clip(np.round(rgb_l), 0, 255).astype(np.uint8))
-        zd = gaussian_blur(zd_l, lidar_blur_px) + lidar_noise_m * rng.standard_normal(zd_l.shape)
+        zd = (gaussian_blur(zd_l, lidar_blur_px) if lidar_blur_px > 0 else zd_l) + lidar_noise_m * rng.standard_normal(zd_l.shape)
         depth = to_portrait(zd.astype(np.float32))
         conf = np.full(depth.shape, 2, np.uint8)
         w2c = FLIP_YZ @ T_p_from_world
@@ -287,3 +287,97 @@ def truncate_file(src, dst, fraction=0.5) -> Path:
 
 def is_zip(path) -> bool:
     return zipfile.is_zipfile(path)
+
+
+# ------------------------------------------- independent reference implementations
+# Written from bundle-format.md / paper-notes.md with the renderer's own K and poses,
+# sharing no code with hndr_classic.
+
+
+def own_bilinear(img, u, v):
+    """Bilinear samples of ``img`` (H, W[, C]) at float arrays ``u``, ``v``; returns
+    values (float64) and the validity mask ``0 <= u <= W-1, 0 <= v <= H-1``."""
+    H, W = img.shape[:2]
+    ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    uu = np.where(ok, u, 0.0)
+    vv = np.where(ok, v, 0.0)
+    x0 = np.clip(np.floor(uu).astype(int), 0, max(W - 2, 0))
+    y0 = np.clip(np.floor(vv).astype(int), 0, max(H - 2, 0))
+    a = uu - x0
+    b = vv - y0
+    I = img.astype(np.float64)
+    if I.ndim == 3:
+        a, b = a[..., None], b[..., None]
+    val = ((1 - a) * (1 - b) * I[y0, x0] + a * (1 - b) * I[y0, x0 + 1]
+           + (1 - a) * b * I[y0 + 1, x0] + a * b * I[y0 + 1, x0 + 1])
+    return val, ok
+
+
+def own_zavg_lowres(scene: RenderedScene, frames=None):
+    """Every frame's phone depth pixel reprojected into the reference depth grid,
+    bilinearly splatted and averaged. Returns (mean (h, w) with NaN holes, weight)."""
+    h, w = scene.depth_shape
+    Kd = scale_K_area(scene.K_portrait, w / scene.image_shape[1])
+    acc = np.zeros((h, w))
+    wgt = np.zeros((h, w))
+    T_ref = scene.T_p_from_world[0]
+    for i in range(scene.num_frames) if frames is None else frames:
+        T_ref_from_i = T_ref @ np.linalg.inv(scene.T_p_from_world[i])
+        z = scene.depths[i].astype(np.float64)
+        r, c = np.mgrid[0:h, 0:w]
+        good = np.isfinite(z) & (z > 0)
+        z, r, c = z[good], r[good], c[good]
+        P = np.stack([(c - Kd[0, 2]) / Kd[0, 0] * z, (r - Kd[1, 2]) / Kd[1, 1] * z, z, np.ones_like(z)])
+        Q = T_ref_from_i @ P
+        u = Kd[0, 0] * Q[0] / Q[2] + Kd[0, 2]
+        v = Kd[1, 1] * Q[1] / Q[2] + Kd[1, 2]
+        u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+        for du in (0, 1):
+            for dv in (0, 1):
+                wt = (1 - np.abs(u - (u0 + du))) * (1 - np.abs(v - (v0 + dv)))
+                uu, vv = u0 + du, v0 + dv
+                inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+                np.add.at(acc, (vv[inside], uu[inside]), wt[inside] * Q[2][inside])
+                np.add.at(wgt, (vv[inside], uu[inside]), wt[inside])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(wgt > 0, acc / wgt, np.nan)
+    return mean, wgt
+
+
+def own_upsample(low, shape):
+    """Bilinear upsampling with depth-pixel centres at ((r+.5)s-.5, (c+.5)s-.5),
+    border values replicated."""
+    h, w = low.shape
+    H, W = shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    r = np.clip((v + 0.5) * h / H - 0.5, 0, h - 1)
+    c = np.clip((u + 0.5) * w / W - 0.5, 0, w - 1)
+    val, _ = own_bilinear(low, c, r)
+    return val
+
+
+def own_photometric_error(scene: RenderedScene, depth, frames=None):
+    """Paper PE with the renderer's K and poses: mean |I_q(x_q) - I_r(x)| and mean
+    squared difference over RGB (0-255) of every in-bounds (pixel, frame, channel)."""
+    H, W = scene.image_shape
+    K = scene.K_portrait
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = np.asarray(depth, np.float64)
+    good = np.isfinite(z) & (z > 0)
+    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z, np.ones_like(z)], -1)
+    ref = scene.images[0].astype(np.float64)
+    s_abs = s_sq = 0.0
+    n = 0
+    for i in range(1, scene.num_frames) if frames is None else frames:
+        T = scene.T_p_from_world[i] @ np.linalg.inv(scene.T_p_from_world[0])
+        Q = P @ T.T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            uq = K[0, 0] * Q[..., 0] / Q[..., 2] + K[0, 2]
+            vq = K[1, 1] * Q[..., 1] / Q[..., 2] + K[1, 2]
+        val, ok = own_bilinear(scene.images[i], uq, vq)
+        ok &= good & (Q[..., 2] > 0)
+        d = np.abs(val[ok] - ref[ok])
+        s_abs += d.sum()
+        s_sq += (d**2).sum()
+        n += d.size
+    return s_abs / n, s_sq / n, n

@@ -279,6 +279,10 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
     num_frames = int(nf.reshape(()))
     if num_frames < 1:
         raise BundleError(f"num_frames: must be at least 1, got {num_frames}")
+    for i in range(num_frames):
+        # name the first missing frame key rather than only the count mismatch
+        if f"info_{i}" not in reader:
+            raise BundleError(f"info_{i}: missing from {name} (num_frames = {num_frames})")
     n_info = sum(1 for k in reader.keys() if k.startswith("info_"))
     if n_info != num_frames:
         raise BundleError(

@@ -1,0 +1,137 @@
+"""The LiDAR baseline Z_avg (hndr_classic.lidar) against ground truth and against the
+independent implementation in conftest.py."""
+
+import numpy as np
+import pytest
+
+from hndr_classic.bundle import load_bundle
+from hndr_classic.errors import HndrError
+from hndr_classic.lidar import (
+    fill_holes_nearest,
+    parse_frame_spec,
+    refine_zavg,
+    reproject_depth_to_ref,
+    select_frames,
+    single_frame_depth,
+    splat_bilinear,
+    upsample_depth,
+    z_avg,
+    z_avg_lowres,
+)
+from hndr_classic.metrics import depth_metrics
+from hndr_classic.result import RefineRequest
+
+from conftest import own_upsample, own_zavg_lowres, render_scene
+
+
+@pytest.fixture(scope="module")
+def bundle(scene_bundle):
+    with load_bundle(scene_bundle.path) as b:
+        yield b
+
+
+def test_zavg_beats_single_frame_on_ground_truth(bundle, scene_bundle):
+    za = z_avg(bundle)
+    single = single_frame_depth(bundle, 0)
+    assert za.shape == single.shape == scene_bundle.image_shape and za.dtype == np.float32
+    m_avg = depth_metrics(za, scene_bundle.gt_depth)
+    m_one = depth_metrics(single, scene_bundle.gt_depth)
+    # 6 frames with independent 3 mm LiDAR noise: averaging must help clearly
+    assert m_avg["gt_mae_mm"] < 0.8 * m_one["gt_mae_mm"]
+    assert m_avg["gt_rmse_mm"] < m_one["gt_rmse_mm"]
+    assert m_avg["gt_median_mm"] < m_one["gt_median_mm"]
+    assert m_avg["gt_within_2mm"] > m_one["gt_within_2mm"]
+
+
+def test_zavg_matches_independent_implementation(bundle, scene_bundle):
+    low, coverage = z_avg_lowres(bundle)
+    mean, wgt = own_zavg_lowres(scene_bundle)
+    well = wgt > 0.5
+    assert well.mean() > 0.95
+    assert np.allclose(low[well], mean[well], atol=2e-6)
+    assert np.allclose(coverage, np.clip(wgt / scene_bundle.num_frames, 0, 1), atol=1e-5)
+    # upsampling: compare where all contributing low-res pixels are well covered
+    up = z_avg(bundle)
+    own = own_upsample(np.where(well, mean, np.nan), scene_bundle.image_shape)
+    ok = np.isfinite(own)
+    assert ok.mean() > 0.9
+    assert np.allclose(up[ok], own[ok], atol=5e-6)
+
+
+def test_single_frame_reprojection_is_geometrically_exact(tmp_path):
+    """Noise-free LiDAR, 40 mm baseline: frame k's depth reprojected into the
+    reference agrees with the reference's own depth to <0.3 mm (median < 1 um) away from the
+    occlusion step and holes. Any error in K_depth, the portrait conversion or the pose
+    convention would move the tilted plane by millimetres."""
+    s = render_scene(tmp_path / "exact.npz", num_frames=3, baseline_mm=40.0, rot_deg=0.5,
+                     lidar_noise_m=0.0, lidar_blur_px=0.0, image_noise=0.0, gt_keys=False)
+    with load_bundle(s.path) as b:
+        ref = b.depths[0].astype(np.float64)
+        for k in (1, 2):
+            low, cov = z_avg_lowres(b, frames=[k])
+            pix, z = reproject_depth_to_ref(b, k)
+            assert pix.shape == (256 * 192, 2) and z.shape == (256 * 192,)
+            # away from the step (depth jumps by 9 cm)
+            jump = np.abs(np.diff(ref, axis=0, prepend=ref[:1])) > 0.01
+            jump |= np.abs(np.diff(ref, axis=1, prepend=ref[:, :1])) > 0.01
+            from scipy import ndimage
+
+            near = ndimage.binary_dilation(jump, iterations=7)  # 40 mm parallax at the step ~5 px
+            inner = np.zeros_like(near)
+            inner[4:-4, 4:-4] = True
+            sel = inner & ~near & (cov > 0.5)  # not a hole (40 mm moves edges ~20 px)
+            assert sel.mean() > 0.6
+            err = np.abs(low[sel] - ref[sel])
+            # splatting a tilted plane biases by <~0.5 px of depth slope (~0.1 mm);
+            # a wrong axis or pose convention shifts ~20 px (several mm)
+            assert np.median(err) < 1e-6
+            assert err.max() < 3e-4
+
+
+def test_refine_zavg_contract(bundle, scene_bundle):
+    res = refine_zavg(bundle, RefineRequest(progress=False))
+    assert res.method == "zavg"
+    assert res.depth.shape == res.confidence.shape == scene_bundle.image_shape
+    assert res.depth.dtype == np.float32 and res.confidence.dtype == np.float32
+    assert 0 <= res.confidence.min() and res.confidence.max() <= 1
+    assert res.runtime_s >= 0
+    assert res.config["frames_used"] == scene_bundle.num_frames
+    assert np.allclose(res.depth, z_avg(bundle))
+    sub = refine_zavg(bundle, RefineRequest(frames=[2, 4]))
+    assert sub.config["frames_used"] == 3  # the reference is always included
+    assert np.allclose(sub.depth, z_avg(bundle, frames=[0, 2, 4]))
+
+
+def test_select_and_parse_frames(bundle):
+    n = bundle.num_frames
+    assert select_frames(bundle) == list(range(1, n))
+    assert select_frames(bundle, include_ref=True) == list(range(n))
+    assert select_frames(bundle, [3, 1, 3]) == [1, 3]
+    with pytest.raises(HndrError, match="out of range"):
+        select_frames(bundle, [n])
+    with pytest.raises(HndrError, match="no query frame"):
+        select_frames(bundle, [0])
+    assert parse_frame_spec(None, 10) is None and parse_frame_spec("all", 10) is None
+    assert parse_frame_spec("stride:4", 10) == [0, 4, 8]
+    assert parse_frame_spec("2:5", 10) == [2, 3, 4]
+    assert parse_frame_spec("1,5,9", 10) == [1, 5, 9]
+    for bad in ["stride:0", "x", "1,a", "stride:"]:
+        with pytest.raises(HndrError, match="frames"):
+            parse_frame_spec(bad, 10)
+
+
+def test_splat_fill_upsample():
+    acc, wgt = splat_bilinear(np.array([[1.25, 2.5], [np.nan, 0], [-5, -5]]),
+                              np.array([2.0, 1.0, 1.0]), (4, 4))
+    assert wgt.sum() == pytest.approx(1.0)
+    assert wgt[2, 1] == pytest.approx(0.75 * 0.5) and wgt[3, 2] == pytest.approx(0.25 * 0.5)
+    assert np.allclose(acc, 2 * wgt)
+    d = np.arange(12.0).reshape(3, 4)
+    valid = np.ones((3, 4), bool)
+    valid[1, 1] = False
+    filled = fill_holes_nearest(np.where(valid, d, np.nan), valid)
+    assert filled[1, 1] in (d[0, 1], d[1, 0], d[1, 2], d[2, 1])
+    with pytest.raises(HndrError):
+        fill_holes_nearest(d, np.zeros((3, 4), bool))
+    up = upsample_depth(d, (6, 8))
+    assert np.allclose(up, own_upsample(d, (6, 8)), atol=1e-5)

@@ -1,0 +1,66 @@
+"""Ground-truth depth metrics (hndr_classic.metrics) against hand-computed values."""
+
+import numpy as np
+import pytest
+
+from hndr_classic.errors import HndrError
+from hndr_classic.metrics import GT_BORDER_PX, depth_metrics, evaluation_mask
+
+
+def test_evaluation_mask_range_and_border():
+    gt = np.full((60, 50), 0.4)
+    gt[20, 20] = 0.1  # too near
+    gt[21, 21] = 0.7  # too far
+    gt[22, 22] = np.nan
+    gt[30, 25] = 0.15  # inclusive ends
+    gt[31, 25] = 0.65
+    m = evaluation_mask(gt)
+    b = GT_BORDER_PX
+    assert b == 16
+    assert not m[:b].any() and not m[-b:].any() and not m[:, :b].any() and not m[:, -b:].any()
+    assert m[b, b] and m[-b - 1, -b - 1]
+    assert not m[20, 20] and not m[21, 21] and not m[22, 22]
+    assert m[30, 25] and m[31, 25]
+    assert m.sum() == (60 - 32) * (50 - 32) - 3
+    assert evaluation_mask(gt, border=0)[0, 0]
+
+
+def test_depth_metrics_hand_computed():
+    gt = np.full((40, 40), 0.5)
+    est = gt.copy()
+    inner = evaluation_mask(gt)
+    idx = np.argwhere(inner)
+    n = len(idx)
+    # errors (mm) assigned in a known pattern: 0.5, 1.5, 3, 10 in equal quarters
+    errs_mm = np.array([0.5, 1.5, 3.0, 10.0])[np.arange(n) % 4]
+    signs = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    est[idx[:, 0], idx[:, 1]] = 0.5 + signs * errs_mm / 1000
+    est[0, 0] = np.nan  # outside the mask anyway
+    m = depth_metrics(est, gt)
+    assert m["gt_pixels"] == n == 64
+    assert m["gt_mae_mm"] == pytest.approx(errs_mm.mean())
+    assert m["gt_rmse_mm"] == pytest.approx(np.sqrt(np.mean(errs_mm**2)))
+    assert m["gt_median_mm"] == pytest.approx(np.median(errs_mm))
+    assert m["gt_absrel"] == pytest.approx(np.mean(errs_mm / 1000 / 0.5))
+    assert m["gt_within_1mm"] == pytest.approx(0.25)
+    assert m["gt_within_2mm"] == pytest.approx(0.5)
+    assert m["gt_within_5mm"] == pytest.approx(0.75)
+    # a perfect estimate
+    p = depth_metrics(gt, gt)
+    assert p["gt_mae_mm"] == 0 and p["gt_within_1mm"] == 1.0
+
+
+def test_depth_metrics_excludes_non_finite_estimates_and_validates():
+    gt = np.full((40, 40), 0.4)
+    est = gt + 0.002
+    est[20, 20] = np.nan
+    m = depth_metrics(est, gt)
+    assert m["gt_pixels"] == 8 * 8 - 1
+    assert m["gt_mae_mm"] == pytest.approx(2.0)
+    with pytest.raises(HndrError, match="shape"):
+        depth_metrics(est[:10], gt)
+    with pytest.raises(HndrError, match="no pixel"):
+        depth_metrics(est, np.full((40, 40), 2.0))
+    mask = np.zeros((40, 40), bool)
+    mask[0, 0] = True
+    assert depth_metrics(est, gt, mask=mask)["gt_pixels"] == 1

@@ -1,0 +1,113 @@
+"""``hndr synth``: render a synthetic bundle from the command line.
+
+The top-level CLI calls :func:`register` to add the subcommand; the handler is
+``args.func(args)`` and returns an exit code. Bad input raises
+:class:`hndr_classic.errors.HndrError` with a one-line message (the top-level CLI
+prints it without a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from hndr_classic.errors import HndrError
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``synth`` subcommand to an argparse subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+
+    Returns
+    -------
+    parser : argparse.ArgumentParser
+        The subcommand's parser (``func`` default set to the handler).
+    """
+    p = subparsers.add_parser(
+        "synth",
+        help="render a synthetic hand-shake bundle with ground truth",
+        description="Ray cast a synthetic bundle (frame_bundle.npz format with gt_depth, "
+        "gt_world_to_camera and scene_name). See docs/synthetic-bundles.md.",
+    )
+    p.add_argument("--scene", required=True,
+                   help="scene name: relief, tabletop or motorcycle")
+    p.add_argument("--frames", type=int, default=120, help="number of frames (60 Hz)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--scale", type=int, default=1,
+                   help="image down-scaling k in 1, 2, 4 (image 1920/k x 1440/k)")
+    p.add_argument("--pose-noise-mm", type=float, default=0.0,
+                   help="per-axis std of translation noise on the stored poses (mm)")
+    p.add_argument("--pose-noise-deg", type=float, default=0.0,
+                   help="per-axis std of rotation noise on the stored poses (degrees)")
+    p.add_argument("--out", required=True, help="output .npz path")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``hndr synth``.
+
+    Returns
+    -------
+    exit_code : int
+        0 on success.
+
+    Raises
+    ------
+    HndrError
+        For an unknown scene, a bad scale or another invalid value.
+    """
+    from tqdm import tqdm
+
+    from hndr_classic.bundle.reader import load_bundle
+    from hndr_classic.synth.bundle import render_bundle
+    from hndr_classic.synth.config import SynthConfig
+    from hndr_classic.synth.shake import max_baseline_m
+
+    config = SynthConfig(
+        scene=args.scene,
+        num_frames=args.frames,
+        seed=args.seed,
+        scale=args.scale,
+        pose_noise_mm=args.pose_noise_mm,
+        pose_noise_deg=args.pose_noise_deg,
+    )
+    if not str(args.out).endswith(".npz"):
+        raise HndrError(f"--out: expected a .npz path, got {args.out!r}")
+    start = time.perf_counter()
+    with tqdm(total=config.num_frames, unit="frame", desc=f"synth {config.scene}",
+              disable=args.no_progress) as bar:
+        path = render_bundle(config, args.out, progress=lambda i: bar.update(1))
+    elapsed = time.perf_counter() - start
+    with load_bundle(path) as b:
+        base_mm = max_baseline_m(b.gt_T_cam_from_world) * 1e3
+        gt = b.gt_depth
+        H, W = b.image_shape
+        print(path)
+        print(
+            f"{config.scene}: {b.num_frames} frames {H}x{W}, max baseline {base_mm:.2f} mm, "
+            f"depth {np.nanmin(gt):.3f}-{np.nanmax(gt):.3f} m, rendered in {elapsed:.1f} s"
+        )
+    return 0
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry point (``python -m hndr_classic.synth.cli synth ...``)."""
+    parser = argparse.ArgumentParser(prog="hndr")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except HndrError as exc:
+        print(f"error: {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

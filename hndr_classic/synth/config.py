@@ -1,0 +1,105 @@
+"""Configuration of a synthetic bundle.
+
+Every knob of the renderer lives in one frozen, validated dataclass so that a bundle
+is fully described by ``SynthConfig`` (plus the code version): the same config
+always renders the same bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from hndr_classic.errors import ConfigError
+
+#: Frame rate of the capture app; frame ``i`` is taken at ``i / FPS`` seconds.
+FPS = 60.0
+
+#: Image down-scaling factors a bundle may be rendered at (image 1920/k x 1440/k).
+ALLOWED_SCALES = (1, 2, 4)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What to render.
+
+    Attributes
+    ----------
+    scene : str
+        Scene name, one of :func:`hndr_classic.synth.list_scenes`.
+    num_frames : int
+        Number of frames, taken at 1/60 s steps (120 frames = 2 s as in the paper).
+    seed : int
+        Seeds every random choice (world frame, hand shake, noise); the scene
+        geometry itself is fixed so that seeds differ only in capture.
+    scale : int
+        Image down-scaling factor k in (1, 2, 4): images are 1920/k x 1440/k and the
+        intrinsics are scaled with area alignment. Phone depth stays 256 x 192.
+    pose_noise_mm : float
+        Per-axis standard deviation (mm) of the translation noise added to every
+        *stored* pose (frame 0 included). Rendering always uses the true poses.
+    pose_noise_deg : float
+        Per-axis standard deviation (degrees) of the rotation-vector noise added to
+        every stored pose.
+    shake_baseline_mm : float
+        Median, over seeds, of the maximum baseline of a 120-frame (2 s) bundle. The
+        Brownian step size is derived from it, so a shorter bundle has a smaller
+        baseline (frames are always 1/60 s apart).
+    tremor_deg : float
+        Median, over seeds, of the maximum rotation from frame 0 over 2 s.
+    image_noise_dn : float
+        Standard deviation of the Gaussian sensor noise in 8-bit digital numbers.
+    lidar_blur_px : float
+        Gaussian blur sigma of the phone depth, in depth-map pixels.
+    lidar_noise_mm : float
+        Per-pixel, per-frame Gaussian noise of the phone depth (mm).
+    lidar_bias_mm : float
+        Amplitude of the smooth low-frequency phone-depth bias (mm).
+    """
+
+    scene: str
+    num_frames: int = 120
+    seed: int = 0
+    scale: int = 1
+    pose_noise_mm: float = 0.0
+    pose_noise_deg: float = 0.0
+    shake_baseline_mm: float = 6.0
+    tremor_deg: float = 0.3
+    image_noise_dn: float = 1.5
+    lidar_blur_px: float = 3.0
+    lidar_noise_mm: float = 1.0
+    lidar_bias_mm: float = 3.0
+
+    def __post_init__(self) -> None:
+        # Imported here: the scene registry imports heavy modules.
+        from hndr_classic.synth.scenes import list_scenes
+
+        if not isinstance(self.scene, str) or self.scene not in list_scenes():
+            raise ConfigError(
+                f"scene: unknown scene {self.scene!r} (choose from {', '.join(list_scenes())})"
+            )
+        if isinstance(self.scale, bool) or self.scale not in ALLOWED_SCALES:
+            raise ConfigError(f"scale: must be 1, 2 or 4, got {self.scale!r}")
+        if isinstance(self.num_frames, bool) or not isinstance(self.num_frames, int) \
+                or self.num_frames < 1:
+            raise ConfigError(f"num_frames: must be a positive integer, got {self.num_frames!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed: must be a non-negative integer, got {self.seed!r}")
+        for name in (
+            "pose_noise_mm", "pose_noise_deg", "shake_baseline_mm", "tremor_deg",
+            "image_noise_dn", "lidar_blur_px", "lidar_noise_mm", "lidar_bias_mm",
+        ):
+            value = getattr(self, name)
+            try:
+                ok = float(value) >= 0.0 and float(value) < float("inf")
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ConfigError(f"{name}: must be a finite number >= 0, got {value!r}")
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """Portrait image size ``(H, W)`` at this scale."""
+        return 1920 // self.scale, 1440 // self.scale
+
+    def to_dict(self) -> dict:
+        return asdict(self)

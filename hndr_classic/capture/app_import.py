@@ -18,7 +18,9 @@ Layout of one frame, all landscape (the sensor's native orientation):
 
 Every plane is turned portrait with ``np.flip(X.T, 1)``; U and V are upsampled to
 full size by pixel replication (each chroma sample covers its 2 x 2 luma block) and
-converted to RGB with BT.709 full-range coefficients.
+converted to RGB with BT.709 full-range coefficients, rounded to the nearest level
+(the authors' converter truncates instead, which darkens every channel by half a
+level on average; rounding is the unbiased choice).
 
 Conversion streams: one frame is decoded, handed to
 :func:`hndr_classic.bundle.write_bundle` and dropped, so memory stays at a few

@@ -21,7 +21,7 @@ from hndr_classic.geometry.camera import (
     scale_intrinsics,
 )
 from hndr_classic.geometry.pose import so3_exp
-from hndr_classic.geometry.projection import pixel_grid, project, reproject, unproject
+from hndr_classic.geometry.projection import pixel_grid, reproject
 
 IMG = (480, 360)  # scale-4 portrait image
 K_PORTRAIT = portrait_intrinsics(scale_intrinsics(IPHONE12PRO_K_LANDSCAPE, 0.25), IMG[1])

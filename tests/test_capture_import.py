@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
@@ -259,3 +258,16 @@ def test_missing_file_and_bad_header_via_cli(recording, tmp_path, capsys):
 def test_empty_folder_is_rejected(tmp_path):
     with pytest.raises(HndrError, match="no recording folders"):
         ai.discover_bundles(tmp_path)
+
+
+def test_json_report_of_a_single_pose_only_folder(recording, tmp_path, capsys):
+    import json
+
+    root, _, _ = recording
+    rc = main(["import-app", str(root / "2022-01-01-poses"), "--out", str(tmp_path), "--json",
+               "--quiet"])
+    assert rc == 0
+    (rep,) = json.loads(capsys.readouterr().out)
+    assert rep["kind"] == "pose_only" and rep["num_frames"] == 12
+    assert rep["duration_s"] == pytest.approx(11 / 60.0, abs=1e-9)
+    assert rep["path"].endswith("2022-01-01-poses/info_bundle.npz") and rep["preview"] is None

@@ -266,3 +266,5 @@ def test_parallax_cli_with_bundle_writes_anaglyph(bundles, tmp_path, capsys):
     assert ana.shape == (*IMG, 3)
     assert main(["parallax", "--bundle", str(pb), "--out", str(out)]) == 2
     assert "pose-only" in capsys.readouterr().err
+    assert main(["parallax", "--bundle", str(fb), "--frame", "6", "--out", str(out)]) == 2
+    assert "frame: must be in 1..5" in capsys.readouterr().err

@@ -227,6 +227,8 @@ def rectified_pair(bundle, rectify_depth_m: float, frame: int | None = None) -> 
     if not bundle.has_images:
         raise HndrError(f"{bundle.path.name}: pose-only bundle has no images to rectify")
     i = largest_baseline_frame(bundle) if frame is None else int(frame)
+    if not 0 < i < bundle.num_frames:
+        raise HndrError(f"frame: must be in 1..{bundle.num_frames - 1}, got {frame}")
     T = bundle.T_qry_from_ref(i)
     H = plane_homography(bundle.K[0], bundle.K[i], T, rectify_depth_m)
     ref = bundle.image(0)

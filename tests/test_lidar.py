@@ -135,3 +135,22 @@ def test_splat_fill_upsample():
         fill_holes_nearest(d, np.zeros((3, 4), bool))
     up = upsample_depth(d, (6, 8))
     assert np.allclose(up, own_upsample(d, (6, 8)), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_zavg_beats_single_frame_on_synth_bundle(tmp_path):
+    """The same property on a bundle from hndr_classic.synth (relief scene), with
+    per-frame LiDAR noise large enough for averaging to matter (its blur and smooth
+    bias are common to all frames, so they stay)."""
+    synth = pytest.importorskip("hndr_classic.synth")
+    path = synth.render_bundle(
+        synth.SynthConfig(scene="relief", num_frames=6, scale=4, seed=1,
+                          lidar_noise_mm=3.0, shake_baseline_mm=12.0),
+        tmp_path / "relief.npz",
+    )
+    with load_bundle(path) as b:
+        assert b.gt_depth is not None
+        m_avg = depth_metrics(z_avg(b), b.gt_depth)
+        m_one = depth_metrics(single_frame_depth(b, 0), b.gt_depth)
+    assert m_avg["gt_mae_mm"] < 0.9 * m_one["gt_mae_mm"]
+    assert m_avg["gt_rmse_mm"] < m_one["gt_rmse_mm"]

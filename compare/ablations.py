@@ -1,0 +1,143 @@
+"""The paper's ablations as ``hndr compare --ablate NAME`` (and a few more).
+
+Each ablation is a list of variants; a variant changes either the query frames or
+config fields of the method (``RefineRequest.overrides``). A method that rejects an
+override (raises :class:`~hndr_classic.errors.ConfigError`) is reported as
+*not supported* for that ablation instead of stopping the comparison; the
+configuration-free ``zavg`` baseline only takes part in the frame ablation.
+
+============  =====================================================================
+``frames``    all frames, every 2nd, 4th, 8th: quality vs runtime per method
+``no-lidar``  Z = 1 m constant and alpha = 0 (expect failure in textureless regions)
+``offsets``   depth offsets to the phone depth (paper) vs direct depth
+``patch``     photometric patch size K in {1, 5, 11, 21}
+============  =====================================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from compare.harness import NO_CONFIG_METHODS, UNSUPPORTED, Harness, Job
+from hndr_classic.errors import HndrError
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One setting of an ablation.
+
+    Attributes
+    ----------
+    label : str
+        Shown in tables and plots.
+    stride : int, optional
+        Use every ``stride``-th frame (frame ablation); ``None`` keeps the main
+        comparison's frames.
+    overrides : tuple of (str, value)
+        Config overrides.
+    x : float, optional
+        Position on the plot's x axis (patch size); frame ablations plot runtime.
+    """
+
+    label: str
+    stride: int | None = None
+    overrides: tuple = ()
+    x: float | None = None
+
+
+@dataclass(frozen=True)
+class Ablation:
+    name: str
+    title: str
+    variants: tuple[Variant, ...]
+    uses_config: bool
+    expectation: str
+
+
+ABLATIONS: dict[str, Ablation] = {
+    a.name: a
+    for a in [
+        Ablation(
+            "frames", "Frame count: quality vs runtime",
+            (Variant("all", 1, x=1), Variant("every 2nd", 2, x=2),
+             Variant("every 4th", 4, x=4), Variant("every 8th", 8, x=8)),
+            uses_config=False,
+            expectation="The paper: skipping every other frame keeps most detail.",
+        ),
+        Ablation(
+            "no-lidar", "No LiDAR: Z = 1 m constant, alpha = 0",
+            (Variant("with LiDAR"),
+             Variant("no LiDAR", overrides=(("alpha", 0.0), ("lidar_init", "constant_1m")))),
+            uses_config=True,
+            expectation="The paper: textureless regions fail, textured ones survive.",
+        ),
+        Ablation(
+            "offsets", "Depth offsets vs direct depth",
+            (Variant("offsets"), Variant("direct depth", overrides=(("use_offsets", False),))),
+            uses_config=True,
+            expectation="The paper: direct depth falls into false matches on repetitive texture.",
+        ),
+        Ablation(
+            "patch", "Patch size K",
+            tuple(Variant(f"K={k}", overrides=(("patch_size", k),), x=k) for k in (1, 5, 11, 21)),
+            uses_config=True,
+            expectation="Larger patches trade detail for robustness in weak texture.",
+        ),
+    ]
+}
+
+
+def parse_ablations(values) -> list[str]:
+    """``--ablate`` values (repeatable, comma-separated, or ``all``) -> names."""
+    names: list[str] = []
+    for v in values or []:
+        for part in str(v).split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if part == "all":
+                names.extend(n for n in ABLATIONS if n not in names)
+                continue
+            if part not in ABLATIONS:
+                raise HndrError(
+                    f"--ablate: unknown '{part}' (choose from {', '.join(ABLATIONS)}, all)"
+                )
+            if part not in names:
+                names.append(part)
+    return names
+
+
+def variant_job(base: Job, ablation: Ablation, variant: Variant, num_frames: int) -> Job:
+    """The job of one variant, derived from the main comparison's job."""
+    frames = base.frames
+    if variant.stride is not None:
+        frames = None if variant.stride == 1 else tuple(range(0, num_frames, variant.stride))
+    overrides = tuple(sorted((dict(base.overrides) | dict(variant.overrides)).items()))
+    return replace(base, frames=frames, overrides=overrides, ablation=ablation.name,
+                   variant=variant.label)
+
+
+def run_ablation(harness: Harness, name: str, main_jobs: list[Job]) -> None:
+    """Run one ablation for every (bundle, method) of the main comparison and record
+    its view ``results["ablations"][name][bundle][method][variant] = run id``."""
+    ablation = ABLATIONS[name]
+    view = harness.results["ablations"].setdefault(name, {})
+    jobs, slots = [], []
+    for base in main_jobs:
+        n = harness.results["bundles"][base.bundle_key]["num_frames"]
+        per_method = view.setdefault(base.bundle_key, {}).setdefault(base.method, {})
+        for variant in ablation.variants:
+            if ablation.uses_config and base.method in NO_CONFIG_METHODS:
+                rid = f"{base.bundle_key}__{base.method}__noconfig"
+                harness.results["runs"][rid] = {
+                    "bundle": base.bundle_key, "method": base.method, "status": UNSUPPORTED,
+                    "error": f"{base.method} has no configuration to ablate",
+                }
+                per_method[variant.label] = rid
+                continue
+            jobs.append(variant_job(base, ablation, variant, n))
+            slots.append((per_method, variant.label))
+    ids = harness.run(jobs)
+    for (per_method, label), rid in zip(slots, ids):
+        per_method[label] = rid
+    harness.save()

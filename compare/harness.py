@@ -1,0 +1,462 @@
+"""Run depth methods on bundles and keep the results in ``DIR/results.json``.
+
+Every (bundle, method, config) combination is a :class:`Job`. Each job runs in a
+fresh ``multiprocessing`` *spawn* child, which
+
+- gives an honest peak resident memory per method (``ru_maxrss`` of a process that
+  did nothing else), and
+- survives crashes: a method that segfaults, runs out of memory or raises is
+  recorded as failed and the comparison carries on.
+
+After every job ``results.json`` is rewritten atomically, and a re-run skips jobs
+whose key (bundle fingerprint, method, request) already finished, so long runs
+survive interruption; ``force=True`` re-runs everything.
+
+Layout of ``DIR``::
+
+    results.json            runs keyed by job id (see :func:`run_record_fields`)
+    results/<id>.npz        each run's DepthResult (hndr_classic.result.save_result)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import re
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hndr_classic.atomic import write_json
+from hndr_classic.errors import ConfigError, HndrError
+
+RESULTS_VERSION = 1
+
+#: Status of a run record.
+OK, FAILED, UNSUPPORTED = "ok", "failed", "unsupported"
+
+#: Methods that have no configuration: override-based ablations do not apply.
+NO_CONFIG_METHODS = frozenset({"zavg"})
+
+
+@dataclass(frozen=True)
+class Job:
+    """One method run on one bundle.
+
+    Attributes
+    ----------
+    bundle : str
+        Path of the bundle file.
+    bundle_key : str
+        Short unique name of the bundle (scene name or file stem).
+    method : str
+    target : str
+        ``"module:function"`` of the run function (taken from the registry in the
+        parent, so tests can register methods the child does not know about).
+    frames : tuple of int, optional
+        Query frames; ``None`` = all.
+    preset : str, optional
+    overrides : tuple of (str, value)
+        Sorted config overrides (ablations).
+    seed : int
+    device : str, optional
+    ablation : str, optional
+        Which ablation this run belongs to (``None`` for the main comparison).
+    variant : str, optional
+        Human-readable ablation setting, e.g. ``"every 4th"`` or ``"K=5"``.
+    """
+
+    bundle: str
+    bundle_key: str
+    method: str
+    target: str
+    frames: tuple[int, ...] | None = None
+    preset: str | None = None
+    overrides: tuple = ()
+    seed: int = 0
+    device: str | None = None
+    ablation: str | None = None
+    variant: str | None = None
+
+    def request_dict(self) -> dict:
+        """The parts of the request that change the result (the cache key)."""
+        return {
+            "frames": list(self.frames) if self.frames is not None else None,
+            "preset": self.preset,
+            "overrides": dict(self.overrides),
+            "seed": self.seed,
+            "device": self.device,
+        }
+
+    def key(self, fingerprint: str) -> str:
+        """Cache key: bundle name, method and a hash of the bundle file and request."""
+        payload = json.dumps({"bundle": fingerprint, "method": self.method,
+                              "target": self.target, "request": self.request_dict()},
+                             sort_keys=True, default=str)
+        digest = hashlib.sha1(payload.encode()).hexdigest()[:10]
+        return f"{self.bundle_key}__{self.method}__{digest}"
+
+
+def bundle_fingerprint(path) -> str:
+    """Identity of a bundle file: resolved path, size and modification time.
+
+    A re-rendered bundle gets a new fingerprint, so stale results are not reused.
+    """
+    p = Path(path).resolve()
+    st = p.stat()
+    return f"{p}:{st.st_size}:{st.st_mtime_ns}"
+
+
+def bundle_keys(paths) -> list[str]:
+    """Short unique, file-name-safe names for bundles (file stems, de-duplicated)."""
+    keys: list[str] = []
+    for p in paths:
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(p).stem) or "bundle"
+        if stem == "frame_bundle":  # the capture app's name: use the folder instead
+            stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(p).resolve().parent.name) or stem
+        key, n = stem, 2
+        while key in keys:
+            key, n = f"{stem}-{n}", n + 1
+        keys.append(key)
+    return keys
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident set size of this process in MiB (Linux reports KiB)."""
+    import resource
+    import sys
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
+
+
+def execute_job(job: Job, out_npz: str, eval_frames=None) -> dict:
+    """Run one job in this process: load, refine, save, evaluate.
+
+    Parameters
+    ----------
+    job : Job
+    out_npz : str
+        Where to save the :class:`~hndr_classic.result.DepthResult`.
+    eval_frames : list of int, optional
+        Frames for the photometric error (default all, whatever the job used, so
+        that ablations are scored on the same footing).
+
+    Returns
+    -------
+    record : dict
+        ``status`` plus, on success, the metrics of :func:`run_record_fields`.
+    """
+    import importlib
+
+    from compare.commands.bundle_tools import evaluate_depth
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.result import RefineRequest, save_result
+
+    module, func = job.target.split(":")
+    try:
+        run = getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        return {"status": FAILED, "error": f"cannot load {job.target}: {exc}"}
+    bundle = load_bundle(job.bundle, warn=False)
+    request = RefineRequest(
+        frames=list(job.frames) if job.frames is not None else None,
+        preset=job.preset, overrides=dict(job.overrides), seed=job.seed,
+        device=job.device, progress=False,
+    )
+    notes = []
+    rss_before = _peak_rss_mb()
+    t0 = time.perf_counter()
+    try:
+        try:
+            result = run(bundle, request)
+        except HndrError as exc:
+            # Presets are per method: one without the requested preset runs its default
+            # (errors name their key first, the project's convention).
+            if request.preset is None or not str(exc).startswith("preset:"):
+                raise
+            notes.append(f"{exc}; ran the method's default config instead")
+            request.preset = None
+            t0 = time.perf_counter()
+            result = run(bundle, request)
+    except HndrError as exc:
+        # An override the method does not know means the ablation does not apply to it.
+        keys = [k for k, _ in job.overrides]
+        if job.ablation is not None and (
+                isinstance(exc, ConfigError) or any(str(exc).startswith(k) for k in keys)):
+            return {"status": UNSUPPORTED, "error": str(exc)}
+        raise
+    wall = time.perf_counter() - t0
+    peak = _peak_rss_mb()  # before evaluation, which is not the method's memory
+    save_result(out_npz, result)
+    metrics = evaluate_depth(bundle, result.depth, frames=eval_frames)
+    return {
+        "status": OK,
+        **metrics,
+        "runtime_s": float(result.runtime_s),
+        "wall_s": float(wall),
+        "peak_rss_mb": float(peak),
+        "rss_before_run_mb": float(rss_before),
+        "config": json.loads(json.dumps(result.config, default=str)),
+        "notes": notes,
+    }
+
+
+def _child_main(job: Job, out_npz: str, conn) -> None:
+    try:
+        rec = execute_job(job, out_npz)
+    except HndrError as exc:
+        rec = {"status": FAILED, "error": str(exc)}
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, never lost
+        rec = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}",
+               "traceback": traceback.format_exc(limit=8)}
+    conn.send(rec)
+    conn.close()
+
+
+def run_isolated(job: Job, out_npz: str, timeout_s: float | None = None) -> dict:
+    """Run a job in a fresh spawn child and return its record.
+
+    A child that dies without answering (segfault, out-of-memory kill) or exceeds
+    ``timeout_s`` gives a ``failed`` record with the reason.
+    """
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_main, args=(job, out_npz, send), daemon=True)
+    proc.start()
+    send.close()
+    rec = None
+    try:
+        if recv.poll(timeout_s):
+            rec = recv.recv()
+    except EOFError:
+        rec = None
+    finally:
+        proc.join(5 if rec is not None else 0.1)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(5)
+    if rec is None:
+        if proc.exitcode is None or proc.exitcode == -15:
+            why = f"timed out after {timeout_s:.0f} s" if timeout_s else "did not finish"
+        else:
+            why = f"child process died (exit code {proc.exitcode})"
+        rec = {"status": FAILED, "error": why}
+    return rec
+
+
+def run_record_fields() -> tuple[str, ...]:
+    """Fields every successful run record carries (besides the GT metrics)."""
+    return ("bundle", "method", "status", "pe_mae", "pe_mse", "runtime_s", "peak_rss_mb",
+            "config", "request", "depth_path")
+
+
+@dataclass
+class CompareOptions:
+    """What ``hndr compare`` does.
+
+    Attributes
+    ----------
+    methods : list of str
+        Requested methods; unavailable ones are reported, not run.
+    preset : str, optional
+        Preset passed to every method (``quick`` or ``paper``).
+    frames : list of int, optional
+        Query frames of the main comparison (``None`` = all).
+    seed : int
+    device : str, optional
+    force : bool
+        Re-run finished jobs.
+    isolate : bool
+        Run each job in a spawn child (honest peak RSS, crash-proof). ``False`` runs
+        in-process (peak RSS is then the whole process's high-water mark).
+    timeout_s : float, optional
+        Per-job limit (isolated runs only).
+    progress : bool
+    method_overrides : dict
+        Per-method config overrides for every run of that method, e.g.
+        ``{"neural": {"epochs": 2}}`` (ablations add theirs on top).
+    """
+
+    methods: list[str] = field(default_factory=lambda: ["zavg", "classic", "neural"])
+    preset: str | None = None
+    frames: list[int] | None = None
+    seed: int = 0
+    device: str | None = None
+    force: bool = False
+    isolate: bool = True
+    timeout_s: float | None = None
+    progress: bool = True
+    method_overrides: dict = field(default_factory=dict)
+
+
+def resolve_methods(names) -> tuple[dict[str, str], dict[str, str]]:
+    """Split requested method names into runnable and missing ones.
+
+    Returns
+    -------
+    runnable : dict
+        name -> ``"module:function"`` target.
+    missing : dict
+        name -> reason it cannot run here.
+
+    Raises
+    ------
+    HndrError
+        For a name that is not in the registry at all.
+    """
+    from compare import methods as registry
+
+    runnable, missing = {}, {}
+    for name in names:
+        spec = registry.get_method(name)
+        reason = spec.unavailable_reason()
+        if reason:
+            missing[name] = reason
+        else:
+            runnable[name] = spec.target
+    return runnable, missing
+
+
+def load_results(out_dir) -> dict:
+    """``DIR/results.json`` or a fresh empty structure."""
+    path = Path(out_dir) / "results.json"
+    if path.exists():
+        try:
+            data = json.loads(path.read_text())
+            if data.get("version") == RESULTS_VERSION and isinstance(data.get("runs"), dict):
+                return data
+        except (json.JSONDecodeError, AttributeError):
+            pass
+    return {"version": RESULTS_VERSION, "bundles": {}, "runs": {}, "missing_methods": {}}
+
+
+def describe_bundle(path) -> dict:
+    """The bundle facts the tables and the report need."""
+    from hndr_classic.bundle import load_bundle
+
+    with load_bundle(path, warn=False) as b:
+        return {
+            "path": str(Path(path).resolve()),
+            "fingerprint": bundle_fingerprint(path),
+            "scene_name": b.scene_name,
+            "num_frames": b.num_frames,
+            "image_shape": list(b.image_shape),
+            "has_gt": b.gt_depth is not None,
+            "max_baseline_mm": float(b.baselines_m().max() * 1000.0),
+        }
+
+
+class Harness:
+    """Runs jobs into one output folder, caching finished ones.
+
+    Parameters
+    ----------
+    out_dir : path-like
+    options : CompareOptions
+    """
+
+    def __init__(self, out_dir, options: CompareOptions):
+        self.out_dir = Path(out_dir)
+        self.options = options
+        self.results = load_results(self.out_dir)
+        (self.out_dir / "results").mkdir(parents=True, exist_ok=True)
+        self._fingerprints: dict[str, str] = {}
+        self._ran: set[str] = set()  # ids run in this session (--force runs each once)
+        self.results.setdefault("main", {})
+        self.results.setdefault("ablations", {})
+
+    def save(self) -> None:
+        write_json(self.out_dir / "results.json", self.results)
+
+    def add_bundles(self, paths) -> list[str]:
+        """Register bundles (validated by loading) and return their keys."""
+        keys = bundle_keys(paths)
+        for key, p in zip(keys, paths):
+            info = describe_bundle(p)
+            self.results["bundles"][key] = info
+            self._fingerprints[key] = info["fingerprint"]
+        return keys
+
+    def job_id(self, job: Job) -> str:
+        return job.key(self._fingerprints[job.bundle_key])
+
+    def is_done(self, job: Job) -> bool:
+        rec = self.results["runs"].get(self.job_id(job))
+        if rec is None or rec.get("status") not in (OK, UNSUPPORTED):
+            return False
+        if rec.get("status") == OK and not (self.out_dir / rec["depth_path"]).exists():
+            return False
+        return True
+
+    def run(self, jobs: list[Job]) -> list[str]:
+        """Run (or reuse) every job; return their run ids in order."""
+        from hndr_classic.progress import progress_bar
+
+        todo, seen = [], set()
+        for j in jobs:  # identical requests (e.g. ablation "all frames" = main) run once
+            jid = self.job_id(j)
+            if jid in seen:
+                continue
+            seen.add(jid)
+            if (self.options.force and jid not in self._ran) or not self.is_done(j):
+                todo.append(j)
+        bar = progress_bar(todo, desc="compare", unit="run", enable=self.options.progress)
+        for job in bar:
+            if hasattr(bar, "set_postfix_str"):
+                label = f"{job.bundle_key}: {job.method}"
+                if job.variant:
+                    label += f" ({job.ablation} {job.variant})"
+                bar.set_postfix_str(label)
+            self._run_one(job)
+            self._ran.add(self.job_id(job))
+        return [self.job_id(j) for j in jobs]
+
+    def _run_one(self, job: Job) -> dict:
+        jid = self.job_id(job)
+        rel = f"results/{jid}.npz"
+        out_npz = str(self.out_dir / rel)
+        t0 = time.perf_counter()
+        if self.options.isolate:
+            rec = run_isolated(job, out_npz, self.options.timeout_s)
+        else:
+            try:
+                rec = execute_job(job, out_npz)
+            except HndrError as exc:
+                rec = {"status": FAILED, "error": str(exc)}
+        rec.update({
+            "bundle": job.bundle_key, "method": job.method, "request": job.request_dict(),
+            "depth_path": rel if rec.get("status") == OK else None,
+            "isolated": self.options.isolate,
+            "job_wall_s": time.perf_counter() - t0,
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        })
+        self.results["runs"][jid] = rec
+        self.save()  # after every job: an interrupted run keeps what it finished
+        return rec
+
+
+def main_jobs(bundle_paths, keys, targets: dict[str, str], options: CompareOptions) -> list[Job]:
+    """The main comparison: every runnable method on every bundle."""
+    frames = tuple(options.frames) if options.frames is not None else None
+    return [
+        Job(str(p), k, m, t, frames=frames, preset=options.preset, seed=options.seed,
+            device=options.device,
+            overrides=tuple(sorted(options.method_overrides.get(m, {}).items())))
+        for p, k in zip(bundle_paths, keys) for m, t in targets.items()
+    ]
+
+
+def view_record(results: dict, run_id: str | None) -> dict | None:
+    """The run record a view entry points to (``None`` if absent)."""
+    if run_id is None:
+        return None
+    return results["runs"].get(run_id)
+
+
+def main_record(results: dict, bundle: str, method: str) -> dict | None:
+    """The main-comparison record of ``method`` on ``bundle``, or ``None``."""
+    return view_record(results, results.get("main", {}).get(bundle, {}).get(method))

@@ -1,0 +1,584 @@
+"""``DIR/report.html``: a self-contained page with figures beside it in ``DIR/figures/``.
+
+Per bundle: the reference image and every method's depth in one shared colour scale,
+surface normals, the solvers' confidence maps, absolute differences (solver vs
+solver, each method vs the truth), error histograms, and an automatically computed
+summary of where the implicit and the explicit solver disagree:
+
+- *textured* pixels are those whose reference-image gradient magnitude (grey levels
+  per pixel, Sobel on the mean of RGB after a Gaussian blur of sigma 1 px) is at
+  least :data:`TEXTURE_THRESHOLD`; the rest are *textureless*;
+- *near depth edges* are pixels within :func:`edge_radius_px` of a depth jump of
+  more than :data:`EDGE_REL_JUMP` (relative, between neighbouring pixels) in the
+  ground truth, or in ``Z_avg`` when the bundle has none.
+
+Then one table and one plot per ablation that was run.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from pathlib import Path
+
+import numpy as np
+
+from compare.harness import OK, main_record, view_record
+from hndr_classic.atomic import atomic_open, atomic_path
+
+#: Reference-image gradient magnitude (grey levels / px) from which a pixel is textured.
+TEXTURE_THRESHOLD = 3.0
+#: Relative depth change between neighbouring pixels that counts as a depth edge.
+EDGE_REL_JUMP = 0.01
+
+#: Display names and fixed colours, so a method looks the same in every figure.
+METHOD_LABELS = {"zavg": "Z_avg (LiDAR)", "classic": "classic (explicit)",
+                 "neural": "neural (implicit MLP)", "gt": "ground truth"}
+METHOD_COLOURS = {"zavg": "#7f7f7f", "classic": "#1f77b4", "neural": "#d62728",
+                  "gt": "#2ca02c"}
+_EXTRA_COLOURS = ["#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22"]
+
+
+def _label(m: str) -> str:
+    return METHOD_LABELS.get(m, m)
+
+
+def _colour(m: str, i: int = 0) -> str:
+    return METHOD_COLOURS.get(m, _EXTRA_COLOURS[i % len(_EXTRA_COLOURS)])
+
+
+# ----------------------------------------------------------------- analysis
+def texture_mask(image: np.ndarray, threshold: float = TEXTURE_THRESHOLD) -> np.ndarray:
+    """Textured pixels of an RGB image.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 array
+    threshold : float
+        Gradient magnitude in grey levels per pixel.
+
+    Returns
+    -------
+    textured : (H, W) bool array
+    """
+    import cv2
+
+    gray = image.astype(np.float32).mean(axis=2)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # Sobel sums 8x the slope
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return np.hypot(gx, gy) >= threshold
+
+
+def edge_radius_px(image_shape) -> int:
+    """Half-width of the near-edge band: 1/120 of the image width, at least 2 px."""
+    return max(2, int(round(image_shape[1] / 120)))
+
+
+def depth_edge_mask(depth: np.ndarray, rel_jump: float = EDGE_REL_JUMP,
+                    radius: int | None = None) -> np.ndarray:
+    """Pixels near depth discontinuities.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        Metres.
+    rel_jump : float
+        Relative change to a 4-neighbour that marks an edge.
+    radius : int, optional
+        Dilation radius in pixels (default :func:`edge_radius_px`).
+
+    Returns
+    -------
+    near_edge : (H, W) bool array
+    """
+    import cv2
+
+    d = np.asarray(depth, dtype=np.float64)
+    jump = np.zeros(d.shape, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dv = np.abs(np.diff(d, axis=0)) / np.minimum(d[1:], d[:-1])
+        du = np.abs(np.diff(d, axis=1)) / np.minimum(d[:, 1:], d[:, :-1])
+    jump[1:] |= dv > rel_jump
+    jump[:-1] |= dv > rel_jump
+    jump[:, 1:] |= du > rel_jump
+    jump[:, :-1] |= du > rel_jump
+    r = edge_radius_px(d.shape) if radius is None else radius
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(jump.astype(np.uint8), kernel).astype(bool)
+
+
+def region_stats(maps: dict[str, np.ndarray], regions: dict[str, np.ndarray]) -> dict:
+    """Mean of each absolute-error map (mm) inside each region.
+
+    Returns
+    -------
+    stats : dict
+        ``{map_name: {region: mean or None}}`` plus ``"_fraction"``: each region's
+        share of the valid pixels.
+    """
+    out = {}
+    valid_all = next(iter(regions.values())) | ~next(iter(regions.values()))
+    for name, m in maps.items():
+        out[name] = {}
+        for rname, mask in regions.items():
+            sel = mask & np.isfinite(m)
+            out[name][rname] = float(np.mean(m[sel])) if sel.any() else None
+    out["_fraction"] = {r: float(mask.sum() / max(1, valid_all.sum()))
+                        for r, mask in regions.items()}
+    return out
+
+
+def solver_pair(methods: list[str]) -> tuple[str, str] | None:
+    """The two methods whose disagreement is summarised: implicit vs explicit when
+    both ran, else the first two non-baseline methods, else a method vs ``zavg``."""
+    if "neural" in methods and "classic" in methods:
+        return ("neural", "classic")
+    solvers = [m for m in methods if m != "zavg"]
+    if len(solvers) >= 2:
+        return solvers[0], solvers[1]
+    if solvers and "zavg" in methods:
+        return solvers[0], "zavg"
+    return None
+
+
+def disagreement_sentences(stats: dict, pair: tuple[str, str], has_gt: bool) -> list[str]:
+    """Plain-language findings from :func:`region_stats` (automatically computed)."""
+    a, b = pair
+    key = f"|{a} - {b}|"
+    s = stats.get(key, {})
+    out = []
+
+    def cmp(r1, r2, what):
+        v1, v2 = s.get(r1), s.get(r2)
+        if v1 is None or v2 is None:
+            return
+        ratio = v1 / v2 if v2 > 0 else math.inf
+        if ratio > 1.25:
+            out.append(f"{_label(a)} and {_label(b)} disagree more on {what[0]} pixels "
+                       f"({v1:.2f} mm mean absolute difference) than on {what[1]} ones "
+                       f"({v2:.2f} mm).")
+        elif ratio < 0.8:
+            out.append(f"{_label(a)} and {_label(b)} disagree more on {what[1]} pixels "
+                       f"({v2:.2f} mm) than on {what[0]} ones ({v1:.2f} mm).")
+        else:
+            out.append(f"Their disagreement is similar on {what[0]} ({v1:.2f} mm) and "
+                       f"{what[1]} ({v2:.2f} mm) pixels.")
+
+    cmp("textureless", "textured", ("textureless", "textured"))
+    cmp("near edges", "away from edges", ("near-edge", "interior"))
+    if has_gt:
+        for region in ("textured", "textureless", "near edges"):
+            ea = stats.get(f"|{a} - gt|", {}).get(region)
+            eb = stats.get(f"|{b} - gt|", {}).get(region)
+            if ea is None or eb is None:
+                continue
+            better = a if ea < eb else b
+            out.append(f"On {region} pixels {_label(better)} is closer to the truth "
+                       f"({min(ea, eb):.2f} vs {max(ea, eb):.2f} mm).")
+    return out
+
+
+# ----------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update({"font.size": 9, "axes.titlesize": 10, "figure.dpi": 100})
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    _plt().close(fig)
+    return path
+
+
+def _panel_grid(n: int, shape, max_cols: int = 4, panel_in: float = 2.6):
+    plt = _plt()
+    cols = min(n, max_cols)
+    rows = int(math.ceil(n / cols))
+    aspect = shape[0] / shape[1]
+    fig, axes = plt.subplots(rows, cols, figsize=(panel_in * cols + 1.0,
+                                                  panel_in * aspect * rows + 0.6),
+                             squeeze=False, layout="constrained")
+    axes = axes.ravel()
+    for ax in axes[n:]:
+        ax.axis("off")
+    return fig, axes[:n]
+
+
+def _image_axes(ax, title):
+    ax.set_title(title)
+    ax.set_xlabel("u [px]")
+    ax.set_ylabel("v [px]")
+
+
+def fig_depths(path, image, depths: dict, vrange) -> Path:
+    """Reference image plus every depth map in one shared colour scale."""
+    from hndr_classic.viz import DEPTH_CMAP
+
+    fig, axes = _panel_grid(len(depths) + 1, image.shape)
+    axes[0].imshow(image)
+    _image_axes(axes[0], "reference image (frame 0)")
+    im = None
+    for ax, (m, d) in zip(axes[1:], depths.items()):
+        im = ax.imshow(d, cmap=DEPTH_CMAP, vmin=vrange[0], vmax=vrange[1])
+        _image_axes(ax, _label(m))
+    cb = fig.colorbar(im, ax=list(axes[1:]), shrink=0.8)
+    cb.set_label("depth z [m] (shared scale)")
+    return _save(fig, path)
+
+
+def fig_normals(path, normals: dict, shape) -> Path:
+    from hndr_classic.viz import normals_to_rgb
+
+    fig, axes = _panel_grid(len(normals), shape)
+    for ax, (m, n) in zip(axes, normals.items()):
+        ax.imshow(normals_to_rgb(n))
+        _image_axes(ax, f"normals: {_label(m)}")
+    fig.suptitle("surface normals, camera frame: RGB = (x right, y up, towards camera)")
+    return _save(fig, path)
+
+
+def fig_maps(path, maps: dict, shape, cmap, vrange, cbar_label, title_fmt="{}") -> Path:
+    fig, axes = _panel_grid(len(maps), shape)
+    im = None
+    for ax, (name, m) in zip(axes, maps.items()):
+        im = ax.imshow(m, cmap=cmap, vmin=vrange[0], vmax=vrange[1])
+        _image_axes(ax, title_fmt.format(name))
+    cb = fig.colorbar(im, ax=list(axes), shrink=0.8)
+    cb.set_label(cbar_label)
+    return _save(fig, path)
+
+
+def fig_regions(path, image, textured, near_edge, edge_source) -> Path:
+    fig, axes = _panel_grid(2, image.shape, panel_in=2.4)
+    gray = image.mean(axis=2) / 255.0
+    for ax, mask, title, colour in ((axes[0], textured, "textured pixels", (1.0, 0.6, 0.0)),
+                                    (axes[1], near_edge, f"near depth edges ({edge_source})",
+                                     (0.0, 0.8, 1.0))):
+        rgb = np.repeat(gray[..., None], 3, axis=2) * 0.6
+        rgb[mask] = 0.4 * rgb[mask] + 0.6 * np.array(colour)
+        ax.imshow(np.clip(rgb, 0, 1))
+        _image_axes(ax, f"{title}: {100 * mask.mean():.0f}%")
+    return _save(fig, path)
+
+
+def fig_histograms(path, errors: dict, xlabel: str, title: str) -> Path:
+    """Histograms of signed errors (mm), one outline per method, shared bins."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
+    finite = np.concatenate([e[np.isfinite(e)] for e in errors.values()]) if errors else []
+    if len(finite):
+        lim = float(np.percentile(np.abs(finite), 99)) or 1.0
+        bins = np.linspace(-lim, lim, 81)
+        for i, (m, e) in enumerate(errors.items()):
+            e = e[np.isfinite(e)]
+            w = np.full(e.shape, 100.0 / max(1, e.size))
+            ax.hist(np.clip(e, -lim, lim), bins=bins, weights=w, histtype="step", lw=1.6,
+                    color=_colour(m, i), label=f"{_label(m)} (MAE {np.mean(np.abs(e)):.2f} mm)")
+        ax.axvline(0, color="k", lw=0.6)
+        ax.legend(fontsize=8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("pixels [%]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig_ablation(path, name: str, rows: list[dict], has_gt: bool) -> Path | None:
+    """Quality per variant: runtime on x for frames, K for patch, bars otherwise."""
+    from compare.ablations import ABLATIONS
+
+    plt = _plt()
+    ok = [r for r in rows if r["record"].get("status") == OK]
+    if not ok:
+        return None
+    metrics = [("pe_mae", "photometric MAE [0-255]")]
+    if has_gt and any("gt_mae_mm" in r["record"] for r in ok):
+        metrics.append(("gt_mae_mm", "ground-truth MAE [mm]"))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.4),
+                             squeeze=False, layout="constrained")
+    series: dict[tuple[str, str], list[dict]] = {}
+    for r in ok:
+        series.setdefault((r["bundle"], r["method"]), []).append(r)
+    labels = [v.label for v in ABLATIONS[name].variants]
+    for ax, (key, ylabel) in zip(axes[0], metrics):
+        for i, ((bundle, method), rs) in enumerate(series.items()):
+            lab = f"{_label(method)}" + (f" · {bundle}" if len({b for b, _ in series}) > 1 else "")
+            colour = _colour(method, i)
+            if name == "frames":
+                xs = [r["record"]["runtime_s"] for r in rs]
+                ys = [r["record"].get(key, np.nan) for r in rs]
+                ax.plot(xs, ys, "o-", color=colour, label=lab)
+                for x, y, r in zip(xs, ys, rs):
+                    ax.annotate(r["variant"], (x, y), fontsize=7, xytext=(3, 3),
+                                textcoords="offset points")
+                ax.set_xlabel("runtime [s]")
+            elif name == "patch":
+                rs = sorted(rs, key=lambda r: labels.index(r["variant"]))
+                xs = [ABLATIONS[name].variants[labels.index(r["variant"])].x for r in rs]
+                ax.plot(xs, [r["record"].get(key, np.nan) for r in rs], "o-", color=colour,
+                        label=lab)
+                ax.set_xlabel("patch size K [px]")
+                ax.set_xticks([1, 5, 11, 21])
+            else:
+                n = len(series)
+                width = 0.8 / n
+                xs = [labels.index(r["variant"]) + (i - (n - 1) / 2) * width for r in rs]
+                ax.bar(xs, [r["record"].get(key, np.nan) for r in rs], width=width,
+                       color=colour, label=lab)
+                ax.set_xticks(range(len(labels)), labels)
+                ax.set_xlabel("variant")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(ABLATIONS[name].title)
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------- page
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;background:#f4f5f7;
+color:#1d1f23;line-height:1.45}
+header{background:#1d2a3a;color:#fff;padding:18px 32px}
+header h1{margin:0;font-size:22px} header p{margin:4px 0 0;color:#c9d3df;font-size:13px}
+main{max-width:1320px;margin:0 auto;padding:16px 32px 48px}
+section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.12);
+padding:16px 22px;margin:18px 0}
+h2{font-size:19px;margin:4px 0 10px;border-bottom:2px solid #e3e6ea;padding-bottom:6px}
+h3{font-size:15px;margin:18px 0 6px;color:#2f4a66}
+table{border-collapse:collapse;font-size:13px;margin:6px 0 10px}
+th,td{border:1px solid #d5d9de;padding:4px 9px;text-align:right}
+th{background:#eef1f5} td:first-child,th:first-child{text-align:left}
+figure{margin:8px 0} figure img{max-width:100%;border:1px solid #e3e6ea}
+figcaption{font-size:12px;color:#555}
+.note{font-size:13px;color:#555} .missing{color:#a33}
+ul.findings li{margin:3px 0}
+"""
+
+
+def md_table_to_html(lines: list[str]) -> str:
+    """Convert this module's own markdown table lines to an HTML table."""
+    if not lines:
+        return ""
+    rows = [ln.strip().strip("|").split("|") for ln in lines if not set(ln) <= set("|-: ")]
+    out = ["<table>"]
+    for i, cells in enumerate(rows):
+        tag = "th" if i == 0 else "td"
+        cells_html = []
+        for c in cells:
+            c = html.escape(c.strip())
+            while c.count("**") >= 2:
+                c = c.replace("**", "<b>", 1).replace("**", "</b>", 1)
+            cells_html.append(f"<{tag}>{c}</{tag}>")
+        out.append("<tr>" + "".join(cells_html) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _figure(rel: str, caption: str) -> str:
+    return (f'<figure><img src="{html.escape(rel)}" alt="{html.escape(caption)}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _stats_table(stats: dict) -> str:
+    regions = list(stats["_fraction"])
+    head = "<tr><th>mean |Δz| [mm]</th>" + "".join(
+        f"<th>{html.escape(r)} ({100 * stats['_fraction'][r]:.0f}%)</th>" for r in regions) + "</tr>"
+    body = []
+    for name, vals in stats.items():
+        if name.startswith("_"):
+            continue
+        cells = "".join(f"<td>{'–' if vals[r] is None else f'{vals[r]:.2f}'}</td>"
+                        for r in regions)
+        body.append(f"<tr><td>{html.escape(name)}</td>{cells}</tr>")
+    return "<table>" + head + "".join(body) + "</table>"
+
+
+def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]) -> tuple[str, list[str]]:
+    """Figures and HTML of one bundle; returns (html, figure paths relative to DIR)."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.result import load_depth_file
+    from hndr_classic.bundle.npz import NpzReader
+    from hndr_classic.viz import CONF_CMAP, ERROR_CMAP, depth_normals
+
+    info = results["bundles"][bundle]
+    figs_dir = out_dir / "figures"
+    figs: list[str] = []
+    parts = [f'<section id="bundle-{html.escape(bundle)}"><h2>Scene: {html.escape(bundle)}</h2>',
+             f'<p class="note">{info["num_frames"]} frames, image {info["image_shape"][1]}×'
+             f'{info["image_shape"][0]} px, max baseline {info["max_baseline_mm"]:.2f} mm'
+             f'{", with ground truth" if info["has_gt"] else ", no ground truth"}.</p>']
+    with load_bundle(info["path"], warn=False) as b:
+        image = b.image(0)
+        K = b.K[0]
+        gt = b.gt_depth
+    depths, confs = {}, {}
+    for m in methods:
+        rec = main_record(results, bundle, m)
+        if rec is None or rec.get("status") != OK:
+            continue
+        npz = out_dir / rec["depth_path"]
+        depths[m] = load_depth_file(npz)
+        with NpzReader(npz) as r:
+            confs[m] = r.array("confidence")
+    if not depths:
+        parts.append('<p class="missing">No method finished on this bundle.</p></section>')
+        return "\n".join(parts), figs
+
+    def add(name, fn, *args, caption):
+        rel = f"figures/{bundle}_{name}.png"
+        if fn(figs_dir / f"{bundle}_{name}.png", *args) is not None:
+            figs.append(rel)
+            parts.append(_figure(rel, caption))
+
+    shown = dict(depths)
+    if gt is not None:
+        shown = {"gt": gt, **depths}
+    base = gt if gt is not None else depths.get("zavg", next(iter(depths.values())))
+    finite = base[np.isfinite(base)]
+    vrange = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99)))
+    parts.append("<h3>Depth</h3>")
+    add("depth", fig_depths, image, shown, vrange,
+        caption="Reference image and depth of every method in one shared colour scale "
+                f"({vrange[0]:.3f}–{vrange[1]:.3f} m).")
+    parts.append("<h3>Surface normals</h3>")
+    add("normals", fig_normals, {m: depth_normals(d, K) for m, d in shown.items()},
+        image.shape, caption="Normals from each depth map's 3-D points; they make "
+                             "mm–cm scale structure visible.")
+    conf_maps = {_label(m): c for m, c in confs.items() if m != "zavg"} or \
+        {_label(m): c for m, c in confs.items()}
+    parts.append("<h3>Confidence</h3>")
+    add("confidence", fig_maps, conf_maps, image.shape, CONF_CMAP, (0.0, 1.0),
+        "confidence [0–1]", caption="Confidence maps of the solvers (Z_avg: reprojection "
+                                    "coverage, shown only when no solver ran).")
+    # Differences in mm.
+    pair = solver_pair(list(depths))
+    diffs = {}
+    if pair:
+        diffs[f"|{pair[0]} - {pair[1]}|"] = np.abs(depths[pair[0]] - depths[pair[1]]) * 1000
+    if gt is not None:
+        for m, d in depths.items():
+            diffs[f"|{m} - gt|"] = np.abs(d - gt) * 1000
+    if diffs:
+        allv = np.concatenate([v[np.isfinite(v)].ravel() for v in diffs.values()])
+        vmax = float(np.percentile(allv, 99)) if allv.size else 1.0
+        parts.append("<h3>Absolute differences</h3>")
+        add("differences", fig_maps, diffs, image.shape, ERROR_CMAP, (0.0, max(vmax, 1e-3)),
+            "|Δz| [mm] (shared scale)",
+            caption="Absolute depth differences between the two solvers and against the truth.")
+    # Histograms.
+    if gt is not None:
+        errs = {m: ((d - gt) * 1000)[np.isfinite(gt)] for m, d in depths.items()}
+        add("histograms", fig_histograms, errs, "signed depth error z - z_gt [mm]",
+            "error against ground truth", caption="Histograms of the signed depth error.")
+    elif "zavg" in depths and len(depths) > 1:
+        errs = {m: ((d - depths["zavg"]) * 1000).ravel() for m, d in depths.items() if m != "zavg"}
+        add("histograms", fig_histograms, errs, "z - z_avg [mm]",
+            "refinement relative to Z_avg (no ground truth)",
+            caption="Histograms of each solver's change to the LiDAR baseline.")
+    # Where they disagree.
+    textured = texture_mask(image)
+    edge_src = "ground truth" if gt is not None else "Z_avg" if "zavg" in depths else pair[0] if pair else next(iter(depths))
+    edge_depth = gt if gt is not None else depths.get("zavg", next(iter(depths.values())))
+    near = depth_edge_mask(edge_depth)
+    add("regions", fig_regions, image, textured, near, edge_src,
+        caption=f"Region definitions: textured = reference-image gradient ≥ "
+                f"{TEXTURE_THRESHOLD:g} grey levels/px; near edges = within "
+                f"{edge_radius_px(image.shape)} px of a depth jump > {100 * EDGE_REL_JUMP:g}% "
+                f"in the {edge_src}.")
+    regions = {"textured": textured, "textureless": ~textured, "near edges": near,
+               "away from edges": ~near}
+    if diffs:
+        stats = region_stats(diffs, regions)
+        parts.append("<h3>Where the methods disagree</h3>")
+        if pair:
+            parts.append("<ul class='findings'>" + "".join(
+                f"<li>{html.escape(s)}</li>" for s in disagreement_sentences(
+                    stats, pair, gt is not None)) + "</ul>")
+        parts.append(_stats_table(stats))
+        results.setdefault("_region_stats", {})[bundle] = stats
+    parts.append("</section>")
+    return "\n".join(parts), figs
+
+
+def ablation_section(out_dir: Path, results: dict, name: str) -> tuple[str, list[str]]:
+    from compare.ablations import ABLATIONS
+    from compare.tables import ablation_rows, ablation_table
+
+    a = ABLATIONS[name]
+    rows = ablation_rows(results, name)
+    has_gt = any(results["bundles"][r["bundle"]].get("has_gt") for r in rows)
+    parts = [f'<section id="ablation-{name}"><h2>Ablation: {html.escape(a.title)}</h2>',
+             f'<p class="note">{html.escape(a.expectation)}</p>',
+             md_table_to_html(ablation_table(results, name))]
+    figs = []
+    rel = f"figures/ablation_{name}.png"
+    if fig_ablation(out_dir / rel, name, rows, has_gt) is not None:
+        figs.append(rel)
+        parts.append(_figure(rel, f"{a.title}: each solver's quality per variant."))
+    unsupported = sorted({(r["method"], r["record"].get("error", "")) for r in rows
+                          if r["record"].get("status") == "unsupported"})
+    if unsupported:
+        parts.append("<p class='note'>Not supported: " + "; ".join(
+            f"{html.escape(m)} ({html.escape(e)})" for m, e in unsupported) + "</p>")
+    parts.append("</section>")
+    return "\n".join(parts), figs
+
+
+def render_report(out_dir, results: dict, progress: bool = False) -> tuple[str, list[str]]:
+    """Make every figure and return (page HTML, figure paths relative to DIR)."""
+    from compare.tables import gt_table, methods_in, pe_table, runtime_table
+    from hndr_classic.progress import progress_bar
+
+    out_dir = Path(out_dir)
+    methods = methods_in(results)
+    figs: list[str] = []
+    missing = results.get("missing_methods") or {}
+    body = ["<section><h2>Summary</h2>"]
+    if missing:
+        body.append("<p class='missing'>Not run here: " + "; ".join(
+            f"<b>{html.escape(m)}</b> ({html.escape(w)})" for m, w in missing.items()) + "</p>")
+    body += ["<h3>Photometric error (paper Table 1 layout): MAE/MSE, 0–255</h3>",
+             md_table_to_html(pe_table(results))]
+    gt = gt_table(results)
+    if gt:
+        body += ["<h3>Ground-truth depth error: MAE/RMSE [mm]</h3>", md_table_to_html(gt)]
+    body += ["<h3>Runtime / peak memory</h3>", md_table_to_html(runtime_table(results)),
+             "<p class='note'>Photometric error alone cannot rank methods on synthetic "
+             "bundles with pose noise (a shared pose error is absorbed into depth): read it "
+             "beside the ground-truth error.</p></section>"]
+    for bundle in progress_bar(list(results.get("main", {})), desc="report", unit="scene",
+                               enable=progress):
+        h, f = bundle_section(out_dir, results, bundle, methods)
+        body.append(h)
+        figs += f
+    for name in results.get("ablations", {}):
+        h, f = ablation_section(out_dir, results, name)
+        body.append(h)
+        figs += f
+    nav = " · ".join(f'<a href="#bundle-{html.escape(b)}" style="color:#cfe3ff">'
+                     f"{html.escape(b)}</a>" for b in results.get("main", {}))
+    page = ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+            "<title>HNDR comparison</title>"
+            f"<style>{CSS}</style></head><body><header><h1>HNDR comparison: "
+            "implicit (MLP) vs explicit (least squares) depth refinement</h1>"
+            f"<p>Methods: {html.escape(', '.join(methods) or 'none')} · scenes: {nav}</p>"
+            "</header><main>" + "\n".join(body) + "</main></body></html>\n")
+    return page, figs
+
+
+def write_report(out_dir, results: dict, progress: bool = False) -> Path:
+    """Write ``DIR/report.html`` (figures in ``DIR/figures/``) atomically."""
+    out_dir = Path(out_dir)
+    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
+    page, _ = render_report(out_dir, results, progress)
+    path = out_dir / "report.html"
+    with atomic_open(path) as f:
+        f.write(page)
+    return path

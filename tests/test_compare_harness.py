@@ -1,0 +1,169 @@
+"""End-to-end tests of ``hndr compare``: results.json, table.md, report.html."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from compare import methods as registry
+from compare.cli import main as cli_main
+from compare.commands.compare_cmd import run_compare
+from compare.harness import CompareOptions, main_record
+from compare.methods import MethodSpec
+from compare.tiny_scene import write_tiny_bundle
+from hndr_classic.result import load_depth_file
+
+FAKE = MethodSpec("fake", "compare_fakes:fake_solver", "test double of a solver")
+CRASH = MethodSpec("crash", "compare_fakes:crashing_solver", "dies mid-run")
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    return write_tiny_bundle(tmp_path_factory.mktemp("b") / "tiny.npz", num_frames=9)
+
+
+@pytest.fixture
+def fake_registry(monkeypatch):
+    methods = dict(registry.METHODS)
+    methods["fake"] = FAKE
+    methods["crash"] = CRASH
+    monkeypatch.setattr(registry, "METHODS", methods)
+    return methods
+
+
+def _solvers_here() -> list[str]:
+    """Real solvers that can run in this checkout (classic, neural when importable)."""
+    return [m for m in ("classic", "neural") if registry.METHODS[m].unavailable_reason() is None]
+
+
+def _referenced_images(html: str) -> list[str]:
+    return re.findall(r'<img src="([^"]+)"', html)
+
+
+@pytest.fixture(scope="module")
+def compared(bundle, tmp_path_factory):
+    """One comparison run shared by the read-only checks below."""
+    mp = pytest.MonkeyPatch()
+    methods = dict(registry.METHODS)
+    methods["fake"] = FAKE
+    mp.setattr(registry, "METHODS", methods)
+    out = tmp_path_factory.mktemp("cmp")
+    wanted = ["zavg", "fake"] + _solvers_here()
+    try:
+        # neural's quick preset trains for minutes; one short epoch exercises the path.
+        res = run_compare([bundle], out, CompareOptions(
+            methods=wanted, preset="quick", progress=False,
+            method_overrides={"neural": {"epochs": 1, "num_samples": 512}}))
+    finally:
+        mp.undo()
+    return out, res, wanted
+
+
+def test_results_json_fields(compared):
+    out, res, wanted = compared
+    data = json.loads((out / "results.json").read_text())
+    assert data["bundles"]["tiny"]["has_gt"] is True
+    for m in wanted:
+        rec = main_record(data, "tiny", m)
+        assert rec["status"] == "ok", rec.get("error")
+        for key in ("pe_mae", "pe_mse", "runtime_s", "peak_rss_mb", "config", "gt_mae_mm",
+                    "gt_rmse_mm", "depth_path"):
+            assert key in rec, key
+        assert 0 < rec["pe_mae"] < 255 and rec["pe_mse"] >= rec["pe_mae"] ** 2 * 0.99
+        # Each run is a separate spawn child: its peak RSS is a real, bounded number.
+        assert 20 < rec["peak_rss_mb"] < 8000
+        depth = load_depth_file(out / rec["depth_path"])
+        assert depth.shape == tuple(data["bundles"]["tiny"]["image_shape"])
+    # The fake solver moves Z_avg 80 % of the way to the truth: the GT metric must see it.
+    z, f = main_record(data, "tiny", "zavg"), main_record(data, "tiny", "fake")
+    assert f["gt_mae_mm"] < 0.5 * z["gt_mae_mm"]
+    assert f["config"]["preset"] == "quick"
+    for m in ("classic", "neural"):
+        assert (data["method_availability"][m] == "available") == (m in wanted)
+
+
+def test_table_md_layout(compared):
+    out, res, wanted = compared
+    text = (out / "table.md").read_text()
+    assert "## Photometric error (paper Table 1 layout)" in text
+    assert "## Ground-truth depth error" in text and "## Runtime" in text
+    header = "| scene | " + " | ".join(wanted) + " |"
+    assert text.count(header) == 3  # PE, GT and runtime tables
+    gt_section = text.split("## Ground-truth depth error")[1].split("## Runtime")[0]
+    row = [ln for ln in gt_section.splitlines() if ln.startswith("| tiny |")][0]
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    # The best (lowest) GT MAE is bold, and it belongs to a method that beats Z_avg.
+    bold = [i for i, c in enumerate(cells) if c.startswith("**")]
+    assert bold and wanted[bold[0]] != "zavg"
+    for c in cells:
+        assert re.fullmatch(r"(\*\*)?[\d.]+(\*\*)?/(\*\*)?[\d.]+(\*\*)?", c), c
+
+
+def test_report_references_every_figure(compared):
+    out, res, wanted = compared
+    html = (out / "report.html").read_text()
+    refs = _referenced_images(html)
+    expected = {f"figures/tiny_{n}.png" for n in
+                ("depth", "normals", "confidence", "differences", "histograms", "regions")}
+    assert expected <= set(refs)
+    for ref in refs:
+        p = out / ref
+        assert p.exists() and p.stat().st_size > 1000, ref
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Where the methods disagree" in html
+    assert "textureless" in html and "near edges" in html
+    for m in ("classic", "neural"):
+        if m not in wanted:
+            assert f"<b>{m}</b>" in html  # reported as not run, with the reason
+
+
+def test_rerun_skips_finished_and_force_reruns(bundle, tmp_path, fake_registry):
+    opts = CompareOptions(methods=["zavg", "fake"], progress=False)
+    run_compare([bundle], tmp_path, opts, report=False)
+    first = json.loads((tmp_path / "results.json").read_text())["runs"]
+    run_compare([bundle], tmp_path, opts, report=False)
+    second = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert {k: v["finished_at"] for k, v in first.items()} == \
+        {k: v["finished_at"] for k, v in second.items()}
+    assert [v["job_wall_s"] for v in first.values()] == [v["job_wall_s"] for v in second.values()]
+    opts.force = True
+    run_compare([bundle], tmp_path, opts, report=False)
+    third = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert set(third) == set(first)
+    assert all(third[k]["job_wall_s"] != first[k]["job_wall_s"] for k in first)
+    # A different config is a different entry, not a cache hit.
+    opts.force, opts.preset = False, "quick"
+    run_compare([bundle], tmp_path, opts, report=False)
+    fourth = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert len(fourth) == 2 * len(first)
+
+
+def test_crashing_method_is_recorded_and_others_finish(bundle, tmp_path, fake_registry):
+    res = run_compare([bundle], tmp_path, CompareOptions(methods=["crash", "zavg"],
+                                                         progress=False), report=False)
+    crash = main_record(res, "tiny", "crash")
+    assert crash["status"] == "failed" and "exit code 3" in crash["error"]
+    assert main_record(res, "tiny", "zavg")["status"] == "ok"
+    assert "failed" in (tmp_path / "table.md").read_text()
+    # A failed entry is not "finished": the next run tries again.
+    res = run_compare([bundle], tmp_path, CompareOptions(methods=["crash"], progress=False),
+                      report=False)
+    assert main_record(res, "tiny", "crash")["job_wall_s"] != crash["job_wall_s"]
+
+
+def test_cli_compare_and_errors(bundle, tmp_path, capsys):
+    rc = cli_main(["compare", str(bundle), "--methods", "zavg", "--out", str(tmp_path),
+                   "--quiet", "--no-report", "--frames", "stride:2"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "| tiny |" in out and "table.md" in out
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert main_record(data, "tiny", "zavg")["request"]["frames"] == [0, 2, 4, 6, 8]
+    assert cli_main(["compare", str(bundle), "--methods", "nope", "--out", str(tmp_path)]) == 2
+    assert "unknown 'nope'" in capsys.readouterr().err
+    assert cli_main(["compare", str(bundle), "--ablate", "bogus", "--out", str(tmp_path)]) == 2
+    assert cli_main(["compare", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2

@@ -101,6 +101,9 @@ class Box:
         n_local[rows, axis] = -np.sign(d[rows, axis])
         return t, n_local @ R.T
 
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return np.asarray(self.centre, dtype=np.float64), float(np.linalg.norm(self.half))
+
 
 @dataclass
 class Cylinder:
@@ -145,6 +148,32 @@ class Cylinder:
         cap[:, 1] = np.sign(p[:, 1])
         n_local = np.where(on_cap[:, None], cap, radial)
         return t, n_local @ R.T
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return (np.asarray(self.centre, dtype=np.float64),
+                float(np.hypot(self.radius, self.half_height)))
+
+
+def rays_near_sphere(origin: np.ndarray, dirs: np.ndarray, centre: np.ndarray,
+                     radius: float) -> np.ndarray:
+    """Which rays pass through a sphere (a cheap bounding test).
+
+    Parameters
+    ----------
+    origin : (3,) array
+    dirs : (N, 3) array
+    centre : (3,) array
+    radius : float
+
+    Returns
+    -------
+    mask : (N,) bool array
+        Conservative (tangent rays count as hits; hits behind the origin too).
+    """
+    oc = origin - centre
+    b = dirs @ oc
+    a = np.einsum("ij,ij->i", dirs, dirs)
+    return b * b - a * (oc @ oc - (radius * 1.001) ** 2) >= 0
 
 
 @dataclass
@@ -196,11 +225,21 @@ class AnalyticScene(Scene):
         surface = np.full(len(dirs), -1, dtype=np.int16)
         normal = np.zeros((len(dirs), 3))
         for k, prim in enumerate(self.primitives):
-            t, n = prim.intersect(origin, dirs)
-            closer = t < best_t
-            best_t = np.where(closer, t, best_t)
-            surface[closer] = k
-            normal[closer] = n[closer]
+            if hasattr(prim, "bounding_sphere"):
+                # Boxes and cylinders cover a small part of the view: intersect only
+                # the rays through their bounding sphere.
+                idx = np.flatnonzero(rays_near_sphere(origin, dirs, *prim.bounding_sphere()))
+                if not len(idx):
+                    continue
+                t, n = prim.intersect(origin, dirs[idx])
+            else:
+                idx = None
+                t, n = prim.intersect(origin, dirs)
+            closer = t < (best_t if idx is None else best_t[idx])
+            sel = np.flatnonzero(closer) if idx is None else idx[closer]
+            best_t[sel] = t[closer]
+            surface[sel] = k
+            normal[sel] = n[closer]
         # Face the viewer (planes and cylinder caps can be seen from either side).
         flip = np.einsum("ij,ij->i", normal, dirs) > 0
         normal[flip] *= -1.0

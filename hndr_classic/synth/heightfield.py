@@ -17,7 +17,7 @@ Marching (per ray, vectorised over all rays):
 3. ``n_bisect`` bisection steps and a final secant step locate it precisely.
 
 A crossing hidden between two march samples (a surface feature thinner than the
-sample spacing along the ray's epipolar line) would be missed; with 20 samples and
+sample spacing along the ray's epipolar line) would be missed; with 16 samples and
 hand-shake segments of at most a few tens of pixels this is well below one pixel.
 """
 
@@ -46,7 +46,7 @@ class HeightFieldScene(Scene):
     """
 
     def __init__(self, name: str, description: str, depth_field: np.ndarray,
-                 radiance: np.ndarray, n_march: int = 20, n_bisect: int = 12) -> None:
+                 radiance: np.ndarray, n_march: int = 16, n_bisect: int = 10) -> None:
         super().__init__()
         if depth_field.shape != self.grid_shape or radiance.shape[:2] != self.grid_shape:
             raise ValueError("depth_field and radiance must have the scene grid shape")
@@ -67,65 +67,86 @@ class HeightFieldScene(Scene):
             self._minmax[r] = box_min_max(self.depth_field, r)
         return self._minmax[r]
 
-    def _f(self, origin, dirs, t):
-        """Signed distance along scene z to the surface and scene pixel at ``t``."""
-        K = self.K_scene
-        x = origin[0] + t * dirs[:, 0]
-        y = origin[1] + t * dirs[:, 1]
-        z = origin[2] + t * dirs[:, 2]
-        inv = 1.0 / z
-        u = (K[0, 0] * x) * inv + K[0, 2]
-        v = (K[1, 1] * y) * inv + K[1, 2]
-        return z - sample_fast(self.depth_field, u, v), u, v
+    def _ray_terms(self, origin, dirs):
+        """Per-ray constants of the scene-camera projection of ``X(t)``.
 
-    def _t_at_scene_depth(self, origin, dirs, z):
-        return (z - origin[2]) / dirs[:, 2]
+        ``u(t) = (fx ox + t fx dx) / (oz + t dz) + cx`` and likewise for v; keeping
+        contiguous per-component arrays makes each march step ~10 vector ops.
+        """
+        K = self.K_scene
+        f32 = np.float32
+        return (
+            f32(K[0, 0] * origin[0]), np.ascontiguousarray(dirs[:, 0] * f32(K[0, 0])),
+            f32(K[1, 1] * origin[1]), np.ascontiguousarray(dirs[:, 1] * f32(K[1, 1])),
+            f32(origin[2]), np.ascontiguousarray(dirs[:, 2]),
+            f32(K[0, 2]), f32(K[1, 2]),
+        )
+
+    def _f(self, terms, t):
+        """Scene-z distance to the surface (negative in front) and scene pixel at ``t``."""
+        fox, adx, foy, ady, oz, dz, cx, cy = terms
+        z = t * dz
+        z += oz
+        u = t * adx
+        u += fox
+        u /= z
+        u += cx
+        v = t * ady
+        v += foy
+        v /= z
+        v += cy
+        z -= sample_fast(self.depth_field, u, v)
+        return z, u, v
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> Hits:
         origin = np.asarray(origin, dtype=np.float32)
         dirs = np.asarray(dirs, dtype=np.float32)
+        terms = self._ray_terms(origin, dirs)
+        oz, dz = terms[4], terms[5]
         eps = np.float32(1e-4)
         zmin, zmax = self.depth_range
-        t0 = self._t_at_scene_depth(origin, dirs, np.float32(zmin) - eps)
-        t1 = self._t_at_scene_depth(origin, dirs, np.float32(zmax) + eps)
-        _, u0, v0 = self._f(origin, dirs, t0)
-        _, u1, v1 = self._f(origin, dirs, t1)
+        t0 = (np.float32(zmin) - eps - oz) / dz
+        t1 = (np.float32(zmax) + eps - oz) / dz
+        _, u0, v0 = self._f(terms, t0)
+        _, u1, v1 = self._f(terms, t1)
         seg = float(np.max(np.hypot(u1 - u0, v1 - v0))) if len(dirs) else 0.0
         lo_map, hi_map = self._window(int(math.ceil(seg / 2.0)) + 2)
         um, vm = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
-        t_a = self._t_at_scene_depth(origin, dirs, sample_nearest(lo_map, um, vm) - eps)
-        t_b = self._t_at_scene_depth(origin, dirs, sample_nearest(hi_map, um, vm) + eps)
+        t_a = (sample_nearest(lo_map, um, vm) - eps - oz) / dz
+        t_b = (sample_nearest(hi_map, um, vm) + eps - oz) / dz
 
         # March: t_a tracks the last sample in front of the surface, t_b the first
         # one behind it.
         n = self.n_march
         step = (t_b - t_a) / np.float32(n - 1)
         start = t_a.copy()
-        f_a, _, _ = self._f(origin, dirs, t_a)
-        f_b = np.full_like(f_a, np.nan)
-        t_hi = t_b.copy()
+        t_end = t_b.copy()
+        f_a, _, _ = self._f(terms, t_a)
+        f_b = np.zeros_like(f_a)
         found = np.zeros(len(dirs), dtype=bool)
         for j in range(1, n):
-            t = start + np.float32(j) * step if j < n - 1 else t_hi
-            f, _, _ = self._f(origin, dirs, t)
-            behind = (f >= 0) & ~found
-            front = (f < 0) & ~found
-            t_b = np.where(behind, t, t_b)
-            f_b = np.where(behind, f, f_b)
-            t_a = np.where(front, t, t_a)
-            f_a = np.where(front, f, f_a)
-            found |= behind
+            t = start + np.float32(j) * step if j < n - 1 else t_end
+            f, _, _ = self._f(terms, t)
+            behind = f >= 0
+            new = behind & ~found
+            front = ~(behind | found)
+            np.copyto(t_b, t, where=new)
+            np.copyto(f_b, f, where=new)
+            np.copyto(t_a, t, where=front)
+            np.copyto(f_a, f, where=front)
+            found |= new
         # Numerically a ray can end without a sign change (f at the far end within
-        # rounding of zero); treat its far end as the hit.
-        f_b = np.where(found, f_b, np.float32(0.0))
+        # rounding of zero); its far end (f_b = 0) is then taken as the hit.
         for _ in range(self.n_bisect):
             t = 0.5 * (t_a + t_b)
-            f, _, _ = self._f(origin, dirs, t)
+            f, _, _ = self._f(terms, t)
             behind = f >= 0
-            t_b = np.where(behind, t, t_b)
-            f_b = np.where(behind, f, f_b)
-            t_a = np.where(behind, t_a, t)
-            f_a = np.where(behind, f_a, f)
+            front = ~behind
+            np.copyto(t_b, t, where=behind)
+            np.copyto(f_b, f, where=behind)
+            np.copyto(t_a, t, where=front)
+            np.copyto(f_a, f, where=front)
+        # Final secant step inside the bracket.
         denom = f_b - f_a
         w = np.where(denom > 0, -f_a / np.where(denom > 0, denom, 1.0), 0.5)
         t = t_a + np.clip(w, 0.0, 1.0) * (t_b - t_a)

@@ -34,6 +34,30 @@ class View:
     depth: np.ndarray
 
 
+def _scene_dirs(px: np.ndarray, K: np.ndarray, R_scene_from_cam: np.ndarray) -> np.ndarray:
+    """Scene-frame directions of pixel rays with unit z in the viewing camera.
+
+    Parameters
+    ----------
+    px : (N, 2) float64 array
+    K : (3, 3) array
+    R_scene_from_cam : (3, 3) array
+
+    Returns
+    -------
+    dirs : (N, 3) float32 array
+    """
+    # float64 for the pixel offsets (exact at 1e-12 px), float32 afterwards: the
+    # 3-D rays need only ~1e-7 relative precision.
+    x = ((px[:, 0] - K[0, 2]) / K[0, 0]).astype(np.float32)
+    y = ((px[:, 1] - K[1, 2]) / K[1, 1]).astype(np.float32)
+    R = R_scene_from_cam.astype(np.float32)
+    dirs = np.empty((len(px), 3), dtype=np.float32)
+    for k in range(3):
+        dirs[:, k] = R[k, 0] * x + R[k, 1] * y + R[k, 2]
+    return dirs
+
+
 def render_pixels(scene: Scene, K: np.ndarray, T_cam_from_scene: np.ndarray,
                   pixels: np.ndarray) -> View:
     """Ray cast arbitrary (sub-pixel) image positions.
@@ -62,17 +86,13 @@ def render_pixels(scene: Scene, K: np.ndarray, T_cam_from_scene: np.ndarray,
     rgb = np.empty((len(px), 3), dtype=np.float32)
     depth = np.empty(len(px), dtype=np.float32)
     for s in range(0, len(px), BATCH):
-        p = px[s:s + BATCH]
-        rays_cam = np.stack(
-            [(p[:, 0] - K[0, 2]) / K[0, 0], (p[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(p))],
-            axis=1,
-        )
-        dirs = rays_cam @ R.T  # unit z in the viewing camera
+        dirs = _scene_dirs(px[s:s + BATCH], K, R)
         hits = scene.intersect(origin, dirs)
-        t = np.asarray(hits.t, dtype=np.float64)
-        points = origin + np.where(np.isfinite(t), t, 0.0)[:, None] * dirs
+        t = np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32)
+        points = dirs * t[:, None]
+        points += origin.astype(np.float32)
         rgb[s:s + BATCH] = scene.radiance(points, hits)
-        depth[s:s + BATCH] = t
+        depth[s:s + BATCH] = hits.t
     return View(rgb.reshape(*lead, 3), depth.reshape(lead))
 
 

@@ -24,8 +24,11 @@ def _remap(img: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int) ->
     width = 1024
     rows = max(1, -(-n // width))
     pad = rows * width - n
-    xm = np.pad(np.asarray(x, dtype=np.float32).reshape(-1), (0, pad)).reshape(rows, width)
-    ym = np.pad(np.asarray(y, dtype=np.float32).reshape(-1), (0, pad)).reshape(rows, width)
+    xm = np.asarray(x, dtype=np.float32).reshape(-1)
+    ym = np.asarray(y, dtype=np.float32).reshape(-1)
+    if pad:
+        xm, ym = np.pad(xm, (0, pad)), np.pad(ym, (0, pad))
+    xm, ym = xm.reshape(rows, width), ym.reshape(rows, width)
     out = cv2.remap(img, xm, ym, interpolation=interpolation, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(-1)[:n]
 
@@ -64,6 +67,9 @@ def sample_nearest(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def sample_exact(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear lookup with exact (unquantised) weights, edges clamped.
 
+    The four neighbours are fetched with nearest-pixel ``cv2.remap`` at integer
+    coordinates (fast, multi-threaded) and blended with float32 weights.
+
     Parameters
     ----------
     img : (H, W, C) float32 array
@@ -75,17 +81,32 @@ def sample_exact(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     values : (N, C) float32 array
     """
     H, W, C = img.shape
-    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, W - 1.0)
-    y = np.clip(np.asarray(y, dtype=np.float32), 0.0, H - 1.0)
-    x0 = np.minimum(x.astype(np.intp), W - 2)
-    y0 = np.minimum(y.astype(np.intp), H - 2)
+    n = int(np.size(x))
+    x = np.clip(np.asarray(x, dtype=np.float32).reshape(-1), 0.0, W - 1.0)
+    y = np.clip(np.asarray(y, dtype=np.float32).reshape(-1), 0.0, H - 1.0)
+    x0 = np.minimum(np.floor(x), np.float32(W - 2))
+    y0 = np.minimum(np.floor(y), np.float32(H - 2))
+    width = 1024
+    rows = max(1, -(-n // width))
+    pad = rows * width - n
+
+    def grid(a):
+        return (np.pad(a, (0, pad)) if pad else a).reshape(rows, width)
+
+    X0, Y0 = grid(x0), grid(y0)
+    X1, Y1 = X0 + 1.0, Y0 + 1.0
+    img = np.ascontiguousarray(img, dtype=np.float32)
+
+    def fetch(xx, yy):
+        return cv2.remap(img, xx, yy, cv2.INTER_NEAREST).reshape(-1, C)[:n]
+
     fx = (x - x0)[:, None]
     fy = (y - y0)[:, None]
-    flat = img.reshape(-1, C)
-    i00 = y0 * W + x0
-    top = flat[i00] * (1.0 - fx) + flat[i00 + 1] * fx
-    bot = flat[i00 + W] * (1.0 - fx) + flat[i00 + W + 1] * fx
-    return (top * (1.0 - fy) + bot * fy).astype(np.float32, copy=False)
+    a, b = fetch(X0, Y0), fetch(X1, Y0)
+    top = a + (b - a) * fx
+    c, d = fetch(X0, Y1), fetch(X1, Y1)
+    bot = c + (d - c) * fx
+    return top + (bot - top) * fy
 
 
 def box_min_max(field: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:

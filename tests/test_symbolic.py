@@ -157,3 +157,32 @@ def test_functions_are_sx_and_cached():
     assert f.name_in() == ["pixel_ref", "depth_ref", "k_ref", "T_qry_from_ref", "k_qry"]
     assert f.size_out(2) == (2, 6)
     assert S.POSE_PARAM_NAMES[0] == "w_x" and len(S.POSE_PARAM_NAMES) == 6
+
+
+def test_gauss_newton_on_depth_recovers_truth():
+    """Use the casadi Jacobian as a solver would: from a depth 1 cm off, Gauss-Newton on
+    the reprojection residual converges to the true depth of a correspondence."""
+    T, pix, z_true, _, _ = _case(21, n=30)
+    target, _ = P.reproject(pix, z_true, K, T, K_Q)
+    z = z_true + np.where(np.arange(z_true.size) % 2, 0.01, -0.01)  # 1 cm off, as Z_avg
+    for _ in range(6):
+        uv, jd, _ = S.reproject_numeric(pix, z, K, T, K_Q)
+        r = uv - target
+        z = z - np.sum(jd * r, axis=1) / np.sum(jd * jd, axis=1)
+    assert np.allclose(z, z_true, atol=1e-9)
+
+
+def test_gauss_newton_on_pose_perturbation_recovers_truth():
+    """The left-perturbation Jacobian recovers a small pose error from many points."""
+    T, pix, z, _, _ = _case(22, n=200)
+    xi_true = np.array([2e-4, -3e-4, 1e-4, 5e-4, -4e-4, 2e-4])
+    T_true = rigid(so3_exp(xi_true[:3]), xi_true[3:]) @ T
+    target, _ = P.reproject(pix, z, K, T_true, K_Q)
+    T_est = T.copy()
+    for _ in range(4):
+        uv, _, jx = S.reproject_numeric(pix, z, K, T_est, K_Q)
+        r = (uv - target).reshape(-1)
+        J = jx.reshape(-1, 6)
+        delta = -np.linalg.lstsq(J, r, rcond=None)[0]
+        T_est = rigid(so3_exp(delta[:3]), delta[3:]) @ T_est
+    assert np.allclose(T_est, T_true, atol=1e-10)

@@ -395,3 +395,30 @@ def test_require_parallax(tmp_path, tiny_bundle_members, scene_bundle):
 
 def test_errors_are_value_errors():
     assert issubclass(BundleError, HndrError) and issubclass(HndrError, ValueError)
+
+
+@pytest.mark.parametrize("protocol", range(6))
+def test_safe_unpickler_reads_benign_info_in_every_protocol(protocol):
+    """Real bundles were pickled by whatever numpy/Python the converter ran; every
+    protocol, and numpy 1.x module names (numpy.core), must load."""
+    from hndr_classic.bundle.safe_pickle import safe_loads
+
+    d = dict(tiny_members()["info_1"].item())
+    d["scalar"] = np.float32(2.5)
+    arr = np.empty((), dtype=object)
+    arr[()] = d
+    data = pickle.dumps(arr, protocol=protocol)
+    out = safe_loads(data, "info_1").item()
+    assert np.array_equal(out["world_to_camera"], d["world_to_camera"])
+    assert out["scalar"] == np.float32(2.5)
+    if protocol <= 2:  # text GLOBAL opcodes: rename to the numpy 1.x module
+        old = safe_loads(data.replace(b"numpy._core", b"numpy.core"), "info_1").item()
+        assert np.array_equal(old["intrinsics"], d["intrinsics"])
+
+
+def test_safe_unpickler_rejects_globals_even_if_harmless_looking():
+    from hndr_classic.bundle.safe_pickle import safe_loads
+
+    for obj in [len, getattr, Path("x"), np.load]:
+        with pytest.raises(BundleError, match="refusing to unpickle"):
+            safe_loads(pickle.dumps(obj), "info_0")

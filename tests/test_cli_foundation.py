@@ -262,3 +262,30 @@ def test_cli_subprocess_no_traceback(bad_files, scene_bundle):
     assert "Traceback" not in r.stderr and not (bad_files["_dir"] / "pwned").exists()
     r = run_subprocess("inspect", scene_bundle.path, "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["num_frames"] == scene_bundle.num_frames
+
+
+@pytest.mark.parametrize("scale", [1, 4])
+def test_inspect_pose_only_bundle(capsys, tmp_path, scale):
+    """A pose-only info_bundle.npz has no image to take W from; cx must still be
+    (W-1) - K[1,2] for the size its intrinsics were scaled to."""
+    from conftest import FLIP_YZ, rigid, rodrigues, scale_K_area
+
+    K_l = scale_K_area(K_LANDSCAPE_FULL, 1.0 / scale)
+    members = {"num_frames": np.array(2)}
+    for i in range(2):
+        T = rigid(rodrigues([0.1, 0.2, 0.3]), [0.004 * i, 0.1, 0.2])
+        arr = np.empty((), dtype=object)
+        arr[()] = {"timestamp": i / 60, "euler_angles": np.zeros(3, np.float32),
+                   "world_pose": np.eye(4, dtype=np.float32),
+                   "intrinsics": K_l.astype(np.float32),
+                   "world_to_camera": (FLIP_YZ @ T).astype(np.float32)}
+        members[f"info_{i}"] = arr
+    p = save_members(tmp_path / "info_bundle.npz", members)
+    rc, out, _ = run_main(capsys, "inspect", p, "--json")
+    assert rc == 0
+    info = json.loads(out)
+    W = 1440 // scale
+    assert info["kind"] == "pose_only" and info["image_shape"] is None
+    assert info["cx"] == pytest.approx((W - 1) - K_l[1, 2], abs=1e-3)
+    assert info["cy"] == pytest.approx(K_l[0, 2], abs=1e-3)
+    assert info["max_baseline_mm"] == pytest.approx(4.0, abs=1e-3)

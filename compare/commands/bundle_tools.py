@@ -19,7 +19,13 @@ from hndr_classic.result import RefineRequest, load_depth_file, save_result
 def inspect_bundle(bundle) -> dict:
     """Summary of a bundle as a JSON-ready dict (the ``inspect`` contract)."""
     info0 = bundle.infos[0]
-    width = bundle.image_shape[1] if bundle.image_shape else FULL_IMAGE_SHAPE[1]
+    if bundle.image_shape:
+        width = bundle.image_shape[1]
+    else:
+        # Pose-only bundle: no image to measure. The portrait width is the landscape
+        # height, ~2 (cy_l + 0.5); pick the nearest documented size (1440 / k).
+        guess = 2.0 * (float(info0.intrinsics[1, 2]) + 0.5)
+        width = min((FULL_IMAGE_SHAPE[1] // k for k in (1, 2, 4)), key=lambda w: abs(w - guess))
     fx_, fy_, cx_, cy_ = (None,) * 4
     K = bundle.K[0] if bundle.K is not None else portrait_intrinsics(info0.intrinsics, width)
     fx_, fy_, cx_, cy_ = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])

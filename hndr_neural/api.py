@@ -1,0 +1,89 @@
+"""``refine_neural``: the paper's implicit model under the common method contract
+(``hndr refine BUNDLE --method neural``)."""
+
+from __future__ import annotations
+
+import time
+
+from hndr_classic.bundle.reader import Bundle, require_parallax
+from hndr_classic.errors import HndrError
+from hndr_classic.lidar import select_frames, z_avg
+from hndr_classic.result import DepthResult, RefineRequest
+from hndr_neural.config import NeuralConfig, load_config
+from hndr_neural.data import build_frame_data
+from hndr_neural.train import Trainer, resolve_device
+
+
+def bundle_fingerprint(bundle: Bundle, frames: list[int], cfg: NeuralConfig) -> dict:
+    """What a checkpoint must match to be resumed on this bundle."""
+    return {
+        "bundle": bundle.path.name,
+        "num_frames": int(bundle.num_frames),
+        "image_shape": list(bundle.image_shape),
+        "frames": [int(i) for i in frames],
+        "K0": [float(x) for x in bundle.K[0].ravel()],
+        "T1": [float(x) for x in bundle.T_cam_from_world[min(1, bundle.num_frames - 1)].ravel()],
+    }
+
+
+def prepare_trainer(bundle: Bundle, request: RefineRequest, cfg: NeuralConfig | None = None):
+    """Config, device, frames and a ready :class:`Trainer` for a request.
+
+    Returns
+    -------
+    trainer : Trainer
+    frames : list of int
+        Query frames used.
+    """
+    if not bundle.has_images:
+        raise HndrError(f"{bundle.path.name}: pose-only bundle has no images to refine from")
+    if cfg is None:
+        cfg = load_config(request.preset, request.config_path, request.overrides)
+    device = resolve_device(request.device or cfg.runtime.device)
+    frames = select_frames(bundle, request.frames)
+    require_parallax(bundle, frames)
+    data = build_frame_data(bundle, frames, cfg.train.downscale, device)
+    trainer = Trainer(data, cfg, seed=request.seed, work_dir=request.work_dir,
+                      resume=request.resume, progress=request.progress,
+                      fingerprint=bundle_fingerprint(bundle, frames, cfg))
+    return trainer, frames
+
+
+def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:
+    """Train the offset MLP and confidence map on a bundle and reconstruct the
+    reference depth at image resolution.
+
+    Parameters
+    ----------
+    bundle : Bundle
+    request : RefineRequest, optional
+        ``preset`` (``paper`` default, ``quick``), ``config_path``, ``overrides``,
+        ``device`` (``cpu``/``cuda``; default auto), ``seed``, ``resume`` +
+        ``work_dir`` (checkpoints, ``losses.csv``), ``frames``, ``progress``.
+
+    Returns
+    -------
+    DepthResult
+        ``depth`` (H, W) metres, ``confidence`` = normalised ``relu(C)``,
+        ``method="neural"``; ``extras`` holds the offset map and the final losses.
+    """
+    request = request or RefineRequest()
+    t0 = time.perf_counter()
+    cfg = load_config(request.preset, request.config_path, request.overrides)
+    trainer, frames = prepare_trainer(bundle, request, cfg)
+    history = trainer.train()
+    z0 = z_avg(bundle, sorted(set(frames) | {0}))
+    depth, conf, offset = trainer.reconstruct(z0)
+    runtime = time.perf_counter() - t0
+    last = history[-1] if history else {}
+    config = cfg.to_dict()
+    config.update({
+        "device": str(trainer.device),
+        "frames_used": len(frames) + 1,
+        "epochs_run": trainer.epoch,
+        "seed": request.seed,
+        "final_photometric_loss": last.get("photometric"),
+        "final_lidar_loss": last.get("lidar"),
+    })
+    extras = {"offset": offset, "z_avg": z0}
+    return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras)

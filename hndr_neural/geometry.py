@@ -1,0 +1,249 @@
+"""Differentiable torch versions of the shared projection chain and image sampling.
+
+These are the numpy functions of :mod:`hndr_classic.geometry.projection` and
+:mod:`hndr_classic.geometry.sampling` written with torch ops so that gradients flow
+to depth; intrinsics and poses always come from the bundle (``bundle.K``,
+``bundle.T_qry_from_ref``), never re-derived here, and ``tests/test_neural_geometry.py``
+checks every function against its numpy counterpart.
+
+Conventions (the project's): pixels ``(u, v)`` = (column, row), integer coordinates
+at pixel centres, OpenCV camera axes, depth = camera z. Functions are dtype-generic
+(float32 in training, float64 in the tests).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hndr_classic.geometry.sampling import gaussian_patch_weights, patch_offsets
+
+
+def unproject(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor,
+              K: torch.Tensor) -> torch.Tensor:
+    """Lift pixels at known depth to camera points (paper Eq. 6).
+
+    Parameters
+    ----------
+    u, v, depth : (...) tensors
+    K : (3, 3) tensor
+
+    Returns
+    -------
+    points_cam : (..., 3) tensor
+    """
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    return torch.stack([x * depth, y * depth, depth], dim=-1)
+
+
+def ray_directions(u: torch.Tensor, v: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Rays with unit z through pixels: ``unproject(u, v, 1, K)``, (..., 3)."""
+    return unproject(u, v, torch.ones_like(u), K)
+
+
+def transform_points(T_b_from_a: torch.Tensor, points_a: torch.Tensor) -> torch.Tensor:
+    """``R points_a + t`` for a (4, 4) transform and (..., 3) points."""
+    return points_a @ T_b_from_a[:3, :3].T + T_b_from_a[:3, 3]
+
+
+def project(points_cam: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Perspective projection (paper Eq. 4).
+
+    Parameters
+    ----------
+    points_cam : (..., 3) tensor
+    K : (3, 3) tensor
+
+    Returns
+    -------
+    u, v : (...) tensors
+        Non-finite where ``z <= 0`` (the caller masks those).
+    """
+    z = points_cam[..., 2]
+    u = K[0, 0] * points_cam[..., 0] / z + K[0, 2]
+    v = K[1, 1] * points_cam[..., 1] / z + K[1, 2]
+    return u, v
+
+
+def in_bounds(u: torch.Tensor, v: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    """Bilinear samples have all four neighbours: ``0 <= u <= W-1``, ``0 <= v <= H-1``."""
+    H, W = shape
+    return (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+
+
+def bilinear_sample(image_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
+                    v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear sampling at continuous coordinates, differentiable in ``u, v`` and,
+    for a float image, in the image.
+
+    The same arithmetic as :func:`hndr_classic.geometry.sampling.bilinear_sample`
+    (coordinates clamped to the valid region, ``u0 = min(floor(u), W - 2)``), so the
+    two agree to rounding. Gathering from a uint8 image and converting only the
+    gathered values keeps full-resolution frames in memory as uint8.
+
+    Parameters
+    ----------
+    image_flat : (H*W, C) or (H*W,) tensor
+        Row-major pixels (``image.reshape(H*W, C)``), any dtype.
+    shape : (H, W)
+    u, v : (...) float tensors
+
+    Returns
+    -------
+    values : (..., C) or (...) tensor of ``u``'s dtype
+        Out-of-bounds samples hold the clamped (border) value; mask them with
+        ``valid``.
+    valid : (...) bool tensor
+    """
+    H, W = shape
+    valid = in_bounds(u, v, shape)
+    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(0.0, W - 1)
+    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(0.0, H - 1)
+    with torch.no_grad():
+        u0 = torch.floor(uc).clamp_(max=max(W - 2, 0))
+        v0 = torch.floor(vc).clamp_(max=max(H - 2, 0))
+        iu0 = u0.long()
+        iv0 = v0.long()
+        iu1 = (iu0 + 1).clamp_(max=W - 1)
+        iv1 = (iv0 + 1).clamp_(max=H - 1)
+        i00 = (iv0 * W + iu0).reshape(-1)
+        i01 = (iv0 * W + iu1).reshape(-1)
+        i10 = (iv1 * W + iu0).reshape(-1)
+        i11 = (iv1 * W + iu1).reshape(-1)
+    fu = uc - u0
+    fv = vc - v0
+    dtype = u.dtype
+
+    def take(idx):
+        return image_flat.index_select(0, idx).to(dtype)
+
+    lead = u.shape
+    if image_flat.ndim == 2:
+        C = image_flat.shape[1]
+        fu_ = fu.reshape(-1, 1)
+        fv_ = fv.reshape(-1, 1)
+        out_shape = (*lead, C)
+    else:
+        fu_ = fu.reshape(-1)
+        fv_ = fv.reshape(-1)
+        out_shape = lead
+    top = take(i00) * (1 - fu_) + take(i01) * fu_
+    bot = take(i10) * (1 - fu_) + take(i11) * fu_
+    out = top * (1 - fv_) + bot * fv_
+    return out.reshape(out_shape), valid
+
+
+def sample_patches(image_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
+                   v: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``K x K`` patches around continuous centres, one batched gather.
+
+    Parameters
+    ----------
+    image_flat : (H*W, C) tensor
+    shape : (H, W)
+    u, v : (M,) tensors
+        Patch centres.
+    offsets : (K*K, 2) tensor
+        ``(du, dv)`` from :func:`patch_offset_tensor` (row-major, aligned with the
+        Gaussian weights).
+
+    Returns
+    -------
+    patches : (M, K*K, C) tensor
+    valid : (M, K*K) bool tensor
+    """
+    uu = u[:, None] + offsets[None, :, 0]
+    vv = v[:, None] + offsets[None, :, 1]
+    return bilinear_sample(image_flat, shape, uu, vv)
+
+
+def window_offsets(patch_size: int, width: int, device=None) -> torch.Tensor:
+    """Flat-index offsets of the ``(K+1) x (K+1)`` pixel window that holds every
+    bilinear neighbour of a ``K x K`` patch, row-major, (``(K+1)**2``,) int64."""
+    d = torch.arange(patch_size + 1, device=device)
+    return (d[:, None] * width + d[None, :]).reshape(-1)
+
+
+def sample_patches_window(image_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
+                          v: torch.Tensor, patch_size: int,
+                          win_offsets: torch.Tensor | None = None,
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fast ``K x K`` patch sampling: one ``(K+1)^2`` window gather per patch.
+
+    All samples of a patch share their fractional position (the offsets are whole
+    pixels), so the four bilinear neighbours of every patch sample lie in one
+    ``(K+1) x (K+1)`` window and the weights are computed once per patch: 3.4x fewer
+    gathers and ``K^2`` fewer weight computations than :func:`sample_patches`, with
+    the same values wherever the whole patch is valid (tested).
+
+    Parameters
+    ----------
+    image_flat : (H*W, C) tensor
+    shape : (H, W)
+        Must be at least ``K + 1`` in both directions.
+    u, v : (M,) tensors
+        Patch centres.
+    patch_size : int
+        ``K``, odd.
+    win_offsets : (``(K+1)**2``,) int64 tensor, optional
+        :func:`window_offsets` for this image width (cached by callers).
+
+    Returns
+    -------
+    patches : (M, K*K, C) tensor
+        Row-major, aligned with :func:`patch_weight_tensor`. Patches that are not
+        entirely inside the image hold values of a shifted window: mask them.
+    valid : (M,) bool tensor
+        The whole patch lies inside ``[0, W-1] x [0, H-1]``.
+    """
+    H, W = shape
+    K = patch_size
+    r = (K - 1) // 2
+    valid = (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)
+    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, W - 1 - r)
+    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, H - 1 - r)
+    with torch.no_grad():
+        u0 = torch.floor(uc).clamp_(max=W - 2 - r)
+        v0 = torch.floor(vc).clamp_(max=H - 2 - r)
+        base = (v0.long() - r) * W + (u0.long() - r)
+        if win_offsets is None:
+            win_offsets = window_offsets(K, W, u.device)
+        idx = (base[:, None] + win_offsets[None, :]).reshape(-1)
+    M = u.shape[0]
+    C = image_flat.shape[1]
+    win = image_flat.index_select(0, idx).to(u.dtype).view(M, K + 1, K + 1, C)
+    fu = (uc - u0).view(M, 1, 1, 1)
+    fv = (vc - v0).view(M, 1, 1, 1)
+    # Separable: along u on all K+1 rows, then along v (2 lerps instead of 3).
+    rows = torch.lerp(win[:, :, :-1], win[:, :, 1:], fu)             # (M, K+1, K, C)
+    out = torch.lerp(rows[:, :-1], rows[:, 1:], fv)                  # (M, K, K, C)
+    return out.reshape(M, K * K, C), valid
+
+
+def patch_offset_tensor(patch_size: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Offsets of :func:`hndr_classic.geometry.sampling.patch_offsets` as a tensor."""
+    return torch.as_tensor(patch_offsets(patch_size), dtype=dtype, device=device)
+
+
+def patch_weight_tensor(patch_size: int, sigma: float | None = None, device=None,
+                        dtype=torch.float32) -> torch.Tensor:
+    """Normalised Gaussian patch weights (sum 1), flattened to (K*K,)."""
+    w = gaussian_patch_weights(patch_size, sigma).ravel()
+    return torch.as_tensor(w, dtype=dtype, device=device)
+
+
+def image_to_depth_grid(u: torch.Tensor, v: torch.Tensor, image_shape: tuple[int, int],
+                        depth_shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image pixel -> phone-depth grid coordinates (bundle-format.md alignment).
+
+    Depth pixel ``(r, c)`` has its centre at image pixel ``((r + 0.5) s - 0.5,
+    (c + 0.5) s - 0.5)``, so image ``u`` maps to ``(u + 0.5) / s - 0.5``.
+    """
+    s = image_shape[0] / depth_shape[0]
+    return (u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5
+
+
+def as_tensor64(a: np.ndarray, device=None, dtype=torch.float32) -> torch.Tensor:
+    """A float64 numpy matrix (intrinsics, poses) as a tensor of ``dtype``."""
+    return torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype)

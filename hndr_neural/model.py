@@ -1,0 +1,182 @@
+"""The implicit depth model: NeRF positional encoding, the offset MLP, and the
+explicit learnable confidence map with its texture-based initialisation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from hndr_neural.config import ConfidenceConfig, ModelConfig
+
+
+def positional_encoding(p: torch.Tensor, num_freqs: int, include_input: bool = True) -> torch.Tensor:
+    """NeRF encoding ``gamma(p)`` of every coordinate (paper Eq. positional_encoding).
+
+    Parameters
+    ----------
+    p : (..., D) tensor
+    num_freqs : int
+        ``L``: frequencies ``2^0 pi .. 2^(L-1) pi``.
+    include_input : bool
+        Prepend the raw coordinates (the public code does).
+
+    Returns
+    -------
+    encoded : (..., D * (2 L + include_input)) tensor
+        ``[p, sin(2^0 pi p), cos(2^0 pi p), ..., sin(2^(L-1) pi p), cos(...)]``.
+    """
+    parts = [p] if include_input else []
+    if num_freqs > 0:
+        freqs = (2.0 ** torch.arange(num_freqs, dtype=p.dtype, device=p.device)) * math.pi
+        x = p[..., None, :] * freqs[:, None]               # (..., L, D)
+        sc = torch.stack([torch.sin(x), torch.cos(x)], dim=-2)   # (..., L, 2, D)
+        parts.append(sc.reshape(*p.shape[:-1], -1))
+    return torch.cat(parts, dim=-1)
+
+
+def encoding_dim(cfg: ModelConfig) -> int:
+    """Number of MLP inputs: ``3 (2L + 1)`` (+3 with RGB)."""
+    return 3 * (2 * cfg.num_freqs + int(cfg.include_input)) + (3 if cfg.use_rgb else 0)
+
+
+class OffsetMLP(nn.Module):
+    """``dz = f(gamma(x), gamma(y), gamma(z), r, g, b)``: first layer, ``hidden_layers``
+    hidden layers of ``hidden_width`` with ReLU, and a linear output (Xavier-normal
+    weights, zero biases, as in the public code).
+
+    Parameters
+    ----------
+    cfg : ModelConfig
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        width = cfg.hidden_width
+        layers: list[nn.Module] = [nn.Linear(encoding_dim(cfg), width), nn.ReLU()]
+        for _ in range(cfg.hidden_layers):
+            layers += [nn.Linear(width, width), nn.ReLU()]
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+        for m in self.net:
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_normal_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, points: torch.Tensor, rgb: torch.Tensor | None = None) -> torch.Tensor:
+        """Depth offsets.
+
+        Parameters
+        ----------
+        points : (M, 3) tensor
+            ``(u / (W-1), v / (H-1), z)``: normalised reference pixel and depth (m).
+        rgb : (M, 3) tensor in [0, 1], optional (required when ``use_rgb``)
+
+        Returns
+        -------
+        dz : (M,) tensor, metres (before the confidence weight)
+        """
+        x = positional_encoding(points, self.cfg.num_freqs, self.cfg.include_input)
+        if self.cfg.use_rgb:
+            x = torch.cat([x, rgb], dim=-1)
+        return self.net(x)[..., 0]
+
+
+# ----------------------------------------------------------------- confidence
+def _gaussian_kernel_1d(taps: int, sigma: float) -> np.ndarray:
+    r = (taps - 1) / 2.0
+    x = np.arange(taps, dtype=np.float64) - r
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    return g / g.sum()
+
+
+def texture_confidence(image_ref: np.ndarray, cfg: ConfidenceConfig,
+                       full_rows: int = 1920) -> np.ndarray:
+    """The public code's initial confidence: high where the image has texture.
+
+    Steps: grey image in [0, 1]; absolute response of the 3x3 "8 minus neighbours"
+    edge filter; ``p x p`` max-pool; Gaussian blur (``blur_taps``, ``blur_sigma`` in
+    pooled pixels); bilinear upsampling back; ``eps + scale * E / max(E)``. The pool
+    factor ``cfg.pool`` is defined at 1920 rows and scaled with the image
+    (``max(1, round(pool * H / 1920))``) so a reduced-size bundle gets a map of the
+    same extent in the scene.
+
+    Parameters
+    ----------
+    image_ref : (H, W, 3) uint8 array
+    cfg : ConfidenceConfig
+    full_rows : int
+        Rows at which ``cfg.pool`` is specified.
+
+    Returns
+    -------
+    conf : (H, W) float32 array
+    """
+    H, W = image_ref.shape[:2]
+    grey = image_ref.astype(np.float32).mean(axis=2) / 255.0
+    kernel = -np.ones((3, 3), np.float32)
+    kernel[1, 1] = 8.0
+    edges = np.abs(cv2.filter2D(grey, -1, kernel, borderType=cv2.BORDER_REFLECT))
+    pool = max(1, int(round(cfg.pool * H / full_rows)))
+    if pool > 1:
+        hp, wp = -(-H // pool), -(-W // pool)
+        padded = np.zeros((hp * pool, wp * pool), np.float32)
+        padded[:H, :W] = edges
+        pooled = padded.reshape(hp, pool, wp, pool).max(axis=(1, 3))
+    else:
+        pooled = edges
+    g = _gaussian_kernel_1d(cfg.blur_taps, cfg.blur_sigma).astype(np.float32)
+    blurred = cv2.sepFilter2D(pooled, -1, g, g, borderType=cv2.BORDER_REFLECT)
+    if blurred.shape != (H, W):
+        blurred = cv2.resize(blurred, (W, H), interpolation=cv2.INTER_LINEAR)
+    peak = float(blurred.max())
+    if not peak > 1e-6:  # float noise of a flat image is ~1e-7 grey levels
+        # No texture at all: nothing photometric to trust anywhere.
+        return np.full((H, W), cfg.eps, np.float32)
+    return (cfg.eps + cfg.scale * blurred / peak).astype(np.float32)
+
+
+def initial_confidence(image_ref: np.ndarray, cfg: ConfidenceConfig) -> np.ndarray:
+    """Initial ``C`` of the configured kind, (H, W) float32."""
+    if cfg.init == "texture":
+        return texture_confidence(image_ref, cfg)
+    return np.full(image_ref.shape[:2], cfg.eps + cfg.scale, np.float32)
+
+
+def median_filter(x: torch.Tensor, size: int, rows_per_chunk: int | None = None) -> torch.Tensor:
+    """``size x size`` median filter of a 2-D map, border mode reflect (like
+    ``scipy.ndimage.median_filter(mode="mirror")``), processed in row chunks so an
+    11x11 filter of a 1920x1440 map needs ~100 MB.
+
+    Parameters
+    ----------
+    x : (H, W) tensor
+    size : int
+        Odd; 1 or 0 returns ``x``.
+
+    Returns
+    -------
+    filtered : (H, W) tensor
+    """
+    if size <= 1:
+        return x
+    r = size // 2
+    H, W = x.shape
+    if H <= r or W <= r:
+        return x  # too small to reflect; nothing meaningful to filter
+    padded = F.pad(x[None, None], (r, r, r, r), mode="reflect")[0, 0]
+    if rows_per_chunk is None:
+        rows_per_chunk = max(1, (1 << 24) // max(1, W * size * size))
+    out = torch.empty_like(x)
+    for r0 in range(0, H, rows_per_chunk):
+        r1 = min(H, r0 + rows_per_chunk)
+        block = padded[r0 : r1 + 2 * r]                     # (rows + 2r, W + 2r)
+        win = block.unfold(0, size, 1).unfold(1, size, 1)  # (rows, W, size, size)
+        out[r0:r1] = win.reshape(r1 - r0, W, size * size).median(dim=-1).values
+    return out

@@ -1,0 +1,472 @@
+"""Training of the implicit model with the paper's backward-forward projection step,
+with atomic checkpoints, exact resume, a per-epoch progress bar and a CSV loss log.
+
+One training step (paper Sec. "Backward-Forward Projection Model"), for a query
+frame ``q``:
+
+1. draw ``M`` continuous pixels ``x`` uniformly inside a ``(K-1)/2`` margin of
+   ``I_q``; bilinearly sample the phone depth ``z = Z_q(x)`` and the colour ``I_q(x)``;
+2. ``X_q = pi^-1(x, z; K_q)``; ``X_r = T_ref_from_qry X_q``; ``x_r = pi(K_r X_r)``;
+3. sample the Gaussian-weighted ``K x K`` reference patch at ``x_r`` and ``C`` at ``x_r``;
+4. ``dz = f(gamma(u_r / (W-1), v_r / (H-1), z_r), rgb)``, ``z' = max(z_r + relu(C) dz,
+   z_min)``; the refined point ``X_f`` is ``z'`` along the reference ray through ``x_r``;
+5. ``x_f = pi(K_q T_qry_from_ref X_f)``; sample the query patch at ``x_f``;
+6. loss = weighted patch MSE(I_r(x_r), I_q(x_f)) + alpha * MSE(z_q(X_f), z).
+
+Only step 5 depends on the parameters through coordinates, so the reference patch
+is sampled without autograd.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from hndr_classic.atomic import atomic_open, atomic_path
+from hndr_classic.errors import ConfigError, HndrError
+from hndr_classic.progress import progress_bar
+from hndr_neural.config import NeuralConfig
+from hndr_neural.data import FrameData
+from hndr_neural.geometry import (
+    bilinear_sample,
+    image_to_depth_grid,
+    patch_weight_tensor,
+    project,
+    ray_directions,
+    sample_patches_window,
+    transform_points,
+    unproject,
+    window_offsets,
+)
+from hndr_neural.model import OffsetMLP, initial_confidence, median_filter
+
+CHECKPOINT_NAME = "checkpoint.pt"
+LOSS_LOG_NAME = "losses.csv"
+CHECKPOINT_VERSION = 1
+
+
+class DepthModel(nn.Module):
+    """The offset MLP and the explicit confidence map ``C`` (working image size).
+
+    Parameters
+    ----------
+    cfg : NeuralConfig
+    conf_init : (H, W) float32 array
+    """
+
+    def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray):
+        super().__init__()
+        self.mlp = OffsetMLP(cfg.model)
+        self.confidence = nn.Parameter(torch.from_numpy(np.ascontiguousarray(conf_init)),
+                                       requires_grad=cfg.confidence.learnable)
+
+    @property
+    def conf_shape(self) -> tuple[int, int]:
+        return tuple(self.confidence.shape)
+
+    def confidence_at(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``relu(C)`` bilinearly sampled at working-size pixels, (...)."""
+        c, _ = bilinear_sample(self.confidence.reshape(-1), self.conf_shape, u, v)
+        return torch.relu(c)
+
+
+@dataclass
+class StepResult:
+    loss: torch.Tensor
+    photometric: float
+    lidar: float
+    n_valid: int
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """``auto``/``None`` -> CUDA if available else CPU; ``cuda`` without a GPU is an error."""
+    name = (name or "auto").lower()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError("device: 'cuda' requested but no CUDA GPU is available to torch")
+        return torch.device(name)
+    if name == "cpu":
+        return torch.device("cpu")
+    raise ConfigError(f"device: {name!r} is not one of auto, cpu, cuda")
+
+
+def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
+                  gen: torch.Generator, weights: torch.Tensor,
+                  win_offsets: torch.Tensor) -> StepResult | None:
+    """Loss of one backward-forward projection step on query row ``row``.
+
+    Parameters
+    ----------
+    model : DepthModel
+    data : FrameData
+    row : int
+        Query row of ``data`` (1..N-1).
+    cfg : NeuralConfig
+    gen : torch.Generator
+        CPU generator: draws are identical on every device.
+    weights : (K*K,) tensor, sums to 1
+    win_offsets : tensor
+        :func:`hndr_neural.geometry.window_offsets` for the working width.
+
+    Returns
+    -------
+    StepResult or None
+        ``None`` if no sample stayed inside both images.
+    """
+    t = cfg.train
+    dev = data.images.device
+    dtype = data.K.dtype
+    H, W = data.shape
+    M = t.num_samples
+    m = cfg.patch_margin
+    draws = torch.rand((2, M), generator=gen, dtype=torch.float64)
+    jitter = torch.randn((2, M), generator=gen, dtype=torch.float64) * t.jitter_px
+    u = (m + draws[0] * max(W - 1 - 2 * m, 0.0)).to(dev, dtype)
+    v = (m + draws[1] * max(H - 1 - 2 * m, 0.0)).to(dev, dtype)
+    jitter = jitter.to(dev, dtype)
+
+    K_q, K_r = data.K[row], data.K[0]
+    img_q, img_r = data.images[row], data.images[0]
+    with torch.no_grad():
+        ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
+        z_q, _ = bilinear_sample(data.depths[row], data.depth_shape, ud, vd)
+        points_q = unproject(u, v, z_q, K_q)
+        points_r = transform_points(data.T_ref_from_qry[row], points_q)
+        z_r = points_r[:, 2]
+        u_r, v_r = project(points_r, K_r)
+        K = t.patch_size
+        patch_r, valid_r = sample_patches_window(img_r, data.shape, u_r, v_r, K, win_offsets)
+        if t.offset_direction == "ray":
+            rays = ray_directions(u_r, v_r, K_r)
+        if cfg.model.rgb_source == "query":
+            rgb, _ = bilinear_sample(img_q, data.shape, u, v)
+        else:
+            rgb = patch_r[:, (K * K) // 2]
+        rgb = rgb / 255.0
+        inputs = torch.stack([(u_r + jitter[0]) / (W - 1), (v_r + jitter[1]) / (H - 1), z_r],
+                             dim=-1)
+    conf = model.confidence_at(u_r, v_r)
+    dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None)
+    z_new = torch.clamp(z_r + conf * dz, min=t.min_depth)
+    if t.offset_direction == "ray":
+        points_f = rays * z_new[:, None]
+    else:
+        points_f = torch.cat([points_r[:, :2], z_new[:, None]], dim=-1)
+    points_fq = transform_points(data.T_qry_from_ref[row], points_f)
+    u_f, v_f = project(points_fq, K_q)
+    patch_f, valid_f = sample_patches_window(img_q, data.shape, u_f, v_f, K, win_offsets)
+    valid = (valid_r & valid_f & (z_r > t.min_depth)
+             & (points_fq[:, 2] > 0) & torch.isfinite(z_q))
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        return None
+    vf = valid.to(dtype)
+    # Gaussian-weighted squared colour difference, mean over RGB, in [0, 1] units.
+    diff = patch_f - patch_r
+    diff2 = (diff * diff).sum(dim=-1)                                # (M, K*K)
+    photo_each = (diff2 @ weights) * (1.0 / (3 * 255.0**2))          # (M,)
+    photo = (photo_each * vf).sum() / n_valid
+    lidar = ((points_fq[:, 2] - z_q).square() * vf).sum() / n_valid
+    loss = photo + t.alpha * lidar
+    return StepResult(loss, float(photo.detach()), float(lidar.detach()), n_valid)
+
+
+def cpu_threads(requested: int) -> int:
+    """Threads for a CPU run: ``requested`` if positive, else 1 on a busy machine
+    (load average >= 1) and torch's default otherwise."""
+    if requested > 0:
+        return requested
+    try:
+        busy = os.getloadavg()[0] >= 1.0
+    except OSError:
+        busy = False
+    return 1 if busy else torch.get_num_threads()
+
+
+def epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    """A CPU generator determined by (seed, epoch) alone, so a resumed run draws
+    exactly what the uninterrupted one would."""
+    g = torch.Generator()
+    g.manual_seed((int(seed) * 1_000_003 + int(epoch) * 7919 + 12345) % (2**63 - 1))
+    return g
+
+
+class Trainer:
+    """Owns the model, optimiser, schedule and checkpoints of one run.
+
+    Parameters
+    ----------
+    data : FrameData
+    cfg : NeuralConfig
+    seed : int
+    work_dir : path-like, optional
+        Checkpoints (``checkpoint.pt``) and ``losses.csv`` go here.
+    resume : bool
+        Continue from ``work_dir/checkpoint.pt`` if it exists.
+    progress : bool
+    fingerprint : dict, optional
+        Identifies the bundle and frames; a checkpoint of another must not be resumed.
+    """
+
+    def __init__(self, data: FrameData, cfg: NeuralConfig, seed: int = 0,
+                 work_dir=None, resume: bool = False, progress: bool = True,
+                 fingerprint: dict | None = None):
+        if resume and work_dir is None:
+            raise ConfigError("resume: needs a work directory (--work-dir) holding the checkpoint")
+        if data.num_query < 1:
+            raise HndrError("frames: no query frame selected")
+        self.data = data
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.work_dir = Path(work_dir) if work_dir is not None else None
+        self.progress = progress
+        self.fingerprint = dict(fingerprint or {})
+        self.device = data.images.device
+        need = cfg.train.patch_size + 1 + 2 * int(math.ceil(cfg.patch_margin))
+        if min(data.shape) < need:
+            raise ConfigError(f"train.patch_size: {cfg.train.patch_size} needs images of at "
+                              f"least {need} px, the working size is {data.shape}")
+        dtype = data.K.dtype
+        conf0 = initial_confidence(data.image_ref, cfg.confidence)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.model = DepthModel(cfg, conf0).to(self.device, dtype)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=cfg.train.lr)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer,
+                                                                gamma=cfg.train.lr_decay)
+        self.win_offsets = window_offsets(cfg.train.patch_size, data.shape[1], self.device)
+        self.weights = patch_weight_tensor(cfg.train.patch_size, cfg.train.patch_sigma,
+                                           self.device, dtype)
+        self.epoch = 0
+        self.history: list[dict] = []
+        if resume:
+            self._try_resume()
+
+    # ------------------------------------------------------------ checkpoints
+    @property
+    def checkpoint_path(self) -> Path | None:
+        return self.work_dir / CHECKPOINT_NAME if self.work_dir is not None else None
+
+    def state(self) -> dict:
+        return {
+            "version": CHECKPOINT_VERSION,
+            "epoch": self.epoch,
+            "seed": self.seed,
+            "config": self.cfg.model_dict(),
+            "fingerprint": self.fingerprint,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "history": self.history,
+        }
+
+    def save_checkpoint(self) -> None:
+        """Write ``checkpoint.pt`` atomically (temp file, then ``os.replace``)."""
+        if self.checkpoint_path is None:
+            return
+        with atomic_path(self.checkpoint_path, suffix=".pt") as tmp:
+            torch.save(self.state(), tmp)
+
+    def _try_resume(self) -> None:
+        path = self.checkpoint_path
+        if not path.exists():
+            warnings.warn(f"resume: no checkpoint in {self.work_dir}; starting from scratch")
+            return
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=True)
+        except Exception as exc:  # corrupt or foreign file: say so in one line
+            raise HndrError(f"{path}: cannot read checkpoint ({exc.__class__.__name__})") from None
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise HndrError(f"{path}: checkpoint version {state.get('version')} is not supported")
+        if state.get("config") != self.cfg.model_dict():
+            raise ConfigError(f"{path}: checkpoint was trained with a different config; "
+                              "use the same preset/config or another --work-dir")
+        if state.get("fingerprint") != self.fingerprint:
+            raise ConfigError(f"{path}: checkpoint belongs to another bundle or frame selection")
+        if state.get("seed") != self.seed:
+            raise ConfigError(f"{path}: checkpoint used seed {state.get('seed')}, not {self.seed}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch = int(state["epoch"])
+        self.history = list(state["history"])
+
+    def write_loss_log(self) -> None:
+        if self.work_dir is None or not self.cfg.runtime.log_csv or not self.history:
+            return
+        buf = io.StringIO()
+        keys = list(self.history[0].keys())
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(self.history)
+        with atomic_open(self.work_dir / LOSS_LOG_NAME, "w") as f:
+            f.write(buf.getvalue())
+
+    # --------------------------------------------------------------- training
+    def train_epoch(self) -> dict:
+        """One pass over the query frames (batch 1), then the median filter of ``C``
+        and the learning-rate decay."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        gen = epoch_generator(self.seed, self.epoch)
+        nq = self.data.num_query
+        order = (torch.randperm(nq, generator=gen) if cfg.train.shuffle
+                 else torch.arange(nq)) + 1
+        lr = self.optimizer.param_groups[0]["lr"]
+        sums = {"photometric": 0.0, "lidar": 0.0, "steps": 0}
+        self.model.train()
+        for row in order.tolist():
+            res = training_step(self.model, self.data, row, cfg, gen, self.weights,
+                                self.win_offsets)
+            if res is None:
+                continue
+            self.optimizer.zero_grad(set_to_none=True)
+            res.loss.backward()
+            self.optimizer.step()
+            sums["photometric"] += res.photometric
+            sums["lidar"] += res.lidar
+            sums["steps"] += 1
+        if cfg.confidence.median_size > 1 and cfg.confidence.learnable:
+            with torch.no_grad():
+                self.model.confidence.copy_(
+                    median_filter(self.model.confidence, cfg.confidence.median_size))
+        self.scheduler.step()
+        n = max(sums["steps"], 1)
+        self.epoch += 1
+        row = {
+            "epoch": self.epoch,
+            "photometric": sums["photometric"] / n,
+            "lidar": sums["lidar"] / n,
+            "total": (sums["photometric"] + cfg.train.alpha * sums["lidar"]) / n,
+            "lr": lr,
+            "steps": sums["steps"],
+            "seconds": time.perf_counter() - t0,
+        }
+        self.history.append(row)
+        return row
+
+    def train(self, epochs: int | None = None,
+              on_epoch_end: Callable[["Trainer"], None] | None = None) -> list[dict]:
+        """Train until ``epochs`` (default ``cfg.train.epochs``) epochs are complete.
+
+        Parameters
+        ----------
+        epochs : int, optional
+        on_epoch_end : callable, optional
+            Called with the trainer after each epoch's checkpoint (tests use it to
+            interrupt a run).
+
+        Returns
+        -------
+        history : list of dict
+            One row per completed epoch (photometric, lidar, total, lr, seconds).
+        """
+        total = self.cfg.train.epochs if epochs is None else int(epochs)
+        det_prev = torch.are_deterministic_algorithms_enabled()
+        use_det = self.cfg.runtime.deterministic and self.device.type == "cpu"
+        if use_det:
+            torch.use_deterministic_algorithms(True)
+        threads_prev = torch.get_num_threads()
+        if self.device.type == "cpu":
+            torch.set_num_threads(cpu_threads(self.cfg.runtime.num_threads))
+        try:
+            bar = progress_bar(range(self.epoch, total), desc="neural", unit="epoch",
+                               enable=self.progress, total=max(total - self.epoch, 0),
+                               initial=0)
+            for _ in bar:
+                row = self.train_epoch()
+                if hasattr(bar, "set_postfix"):
+                    bar.set_postfix(photo=f"{row['photometric']:.3e}",
+                                    lidar=f"{row['lidar']:.2e}", lr=f"{row['lr']:.1e}")
+                last = self.epoch == total
+                if last or self.epoch % self.cfg.runtime.checkpoint_every == 0:
+                    self.save_checkpoint()
+                    self.write_loss_log()
+                if on_epoch_end is not None:
+                    on_epoch_end(self)
+        finally:
+            if use_det and not det_prev:
+                torch.use_deterministic_algorithms(False)
+            torch.set_num_threads(threads_prev)
+        return self.history
+
+    # ---------------------------------------------------------- reconstruction
+    @torch.no_grad()
+    def reconstruct(self, z_init: np.ndarray, chunk: int | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Query the model on every pixel of the reference grid (paper "Final
+        reconstruction"): inputs are the pixel, ``Z_avg`` and ``I_r``.
+
+        Parameters
+        ----------
+        z_init : (H0, W0) array
+            ``Z_avg`` at the bundle's image size (any size works; pixels are mapped
+            to the working grid with the area alignment).
+        chunk : int, optional
+            Pixels per MLP call (default ``cfg.runtime.recon_chunk``).
+
+        Returns
+        -------
+        depth : (H0, W0) float32 array
+            ``max(Z_avg + relu(C) dz, z_min)``.
+        confidence : (H0, W0) float32 array
+            ``relu(C) / max(relu(C))`` in [0, 1].
+        offset : (H0, W0) float32 array
+            ``relu(C) dz``, metres.
+        """
+        return reconstruct_depth(self.model, self.data, z_init, self.cfg, chunk)
+
+
+@torch.no_grad()
+def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
+                      cfg: NeuralConfig, chunk: int | None = None):
+    """See :meth:`Trainer.reconstruct`."""
+    model.eval()
+    dev = data.images.device
+    dtype = data.K.dtype
+    H0, W0 = z_init.shape
+    H, W = data.shape
+    s = H / H0
+    chunk = int(chunk or cfg.runtime.recon_chunk)
+    rows_per_chunk = max(1, chunk // W0)
+    z_all = torch.from_numpy(np.ascontiguousarray(z_init, dtype=np.float32))
+    cmax = float(torch.relu(model.confidence).max())
+    depth = np.empty((H0, W0), np.float32)
+    conf = np.empty((H0, W0), np.float32)
+    offset = np.empty((H0, W0), np.float32)
+    cols = torch.arange(W0, dtype=dtype, device=dev)
+    for r0 in range(0, H0, rows_per_chunk):
+        r1 = min(H0, r0 + rows_per_chunk)
+        rows = torch.arange(r0, r1, dtype=dtype, device=dev)
+        v0, u0 = torch.meshgrid(rows, cols, indexing="ij")
+        uw = ((u0 + 0.5) * s - 0.5).reshape(-1)
+        vw = ((v0 + 0.5) * s - 0.5).reshape(-1)
+        z = z_all[r0:r1].reshape(-1).to(dev, dtype)
+        rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
+        inputs = torch.stack([uw / (W - 1), vw / (H - 1), z], dim=-1)
+        c = model.confidence_at(uw, vw)
+        dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None)
+        off = c * dz
+        zn = torch.clamp(z + off, min=cfg.train.min_depth)
+        depth[r0:r1] = zn.reshape(r1 - r0, W0).float().cpu().numpy()
+        conf[r0:r1] = (c / cmax if cmax > 0 else c).reshape(r1 - r0, W0).float().cpu().numpy()
+        offset[r0:r1] = off.reshape(r1 - r0, W0).float().cpu().numpy()
+    return depth, np.clip(conf, 0.0, 1.0), offset
+
+
+def finite_or_nan(x: float) -> float:
+    return x if math.isfinite(x) else float("nan")

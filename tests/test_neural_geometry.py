@@ -1,0 +1,169 @@
+"""The torch projection chain and samplers of hndr_neural agree with the shared numpy
+ones (one source of truth for camera conventions)."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from scipy import ndimage  # noqa: E402
+
+from hndr_classic.bundle import load_bundle  # noqa: E402
+from hndr_classic.geometry import projection as npproj  # noqa: E402
+from hndr_classic.geometry.pose import invert_rigid, so3_exp  # noqa: E402
+from hndr_classic.geometry.sampling import bilinear_sample as np_bilinear  # noqa: E402
+from hndr_classic.geometry.sampling import sample_patches as np_patches  # noqa: E402
+from hndr_neural import geometry as tg  # noqa: E402
+from hndr_neural.data import build_frame_data  # noqa: E402
+from hndr_neural.model import median_filter, positional_encoding  # noqa: E402
+from hndr_neural.synthetic import make_planes_bundle  # noqa: E402
+
+RNG = np.random.default_rng(0)
+K = np.array([[393.5, 0.0, 180.7], [0.0, 392.9, 239.2], [0.0, 0.0, 1.0]])
+
+
+def _pose():
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(np.array([0.004, -0.003, 0.002]))
+    T[:3, 3] = [0.004, -0.002, 0.0005]
+    return T
+
+
+def t64(a):
+    return torch.as_tensor(np.asarray(a, dtype=np.float64))
+
+
+def test_unproject_transform_project_match_numpy():
+    pix = RNG.uniform([0, 0], [359, 479], size=(500, 2))
+    z = RNG.uniform(0.2, 0.6, size=500)
+    T = _pose()
+    pts_np = npproj.unproject(pix, z, K)
+    pts_t = tg.unproject(t64(pix[:, 0]), t64(pix[:, 1]), t64(z), t64(K))
+    np.testing.assert_allclose(pts_t.numpy(), pts_np, rtol=0, atol=1e-12)
+    q_np = npproj.transform_points(T, pts_np)
+    q_t = tg.transform_points(t64(T), pts_t)
+    np.testing.assert_allclose(q_t.numpy(), q_np, atol=1e-12)
+    uv_np = npproj.project(q_np, K)
+    u_t, v_t = tg.project(q_t, t64(K))
+    np.testing.assert_allclose(np.stack([u_t.numpy(), v_t.numpy()], -1), uv_np, atol=1e-9)
+    ref_np, zq_np = npproj.reproject(pix, z, K, T, K)
+    np.testing.assert_allclose(uv_np, ref_np, atol=1e-12)
+    np.testing.assert_allclose(q_t[:, 2].numpy(), zq_np, atol=1e-12)
+    rays = tg.ray_directions(t64(pix[:, 0]), t64(pix[:, 1]), t64(K))
+    np.testing.assert_allclose(rays.numpy(), npproj.unproject_jacobian_depth(pix, K), atol=1e-12)
+
+
+def test_bilinear_sample_matches_numpy_including_borders():
+    img = RNG.integers(0, 256, size=(23, 17, 3), dtype=np.uint8)
+    pix = np.concatenate([
+        RNG.uniform([-2, -2], [18, 24], size=(400, 2)),
+        np.array([[0, 0], [16, 22], [16, 0], [0, 22], [15.5, 21.99], [-0.01, 3], [16.01, 3]]),
+    ])
+    vals_np, valid_np = np_bilinear(img, pix)
+    vals_t, valid_t = tg.bilinear_sample(torch.from_numpy(img.reshape(-1, 3)), (23, 17),
+                                         t64(pix[:, 0]), t64(pix[:, 1]))
+    np.testing.assert_array_equal(valid_t.numpy(), valid_np)
+    np.testing.assert_allclose(vals_t.numpy()[valid_np], vals_np[valid_np], atol=1e-4)
+    # single-channel float map (the confidence map)
+    c = RNG.normal(size=(23, 17)).astype(np.float32)
+    cv_np, _ = np_bilinear(c, pix)
+    cv_t, _ = tg.bilinear_sample(torch.from_numpy(c.reshape(-1)).double(), (23, 17),
+                                 t64(pix[:, 0]), t64(pix[:, 1]))
+    np.testing.assert_allclose(cv_t.numpy()[valid_np], cv_np[valid_np], atol=1e-5)
+
+
+@pytest.mark.parametrize("K_patch", [3, 11])
+def test_window_patch_sampler_matches_numpy_patches(K_patch):
+    img = RNG.integers(0, 256, size=(40, 30, 3), dtype=np.uint8)
+    r = (K_patch - 1) // 2
+    centres = np.concatenate([
+        RNG.uniform([r, r], [29 - r, 39 - r], size=(200, 2)),
+        np.array([[r, r], [29 - r, 39 - r], [29 - r, r], [r + 0.5, 39 - r]]),
+        RNG.uniform([-3, -3], [33, 43], size=(50, 2)),     # some invalid
+    ])
+    ref, ref_valid = np_patches(img, centres, K_patch)
+    flat = torch.from_numpy(img.reshape(-1, 3))
+    out, valid = tg.sample_patches_window(flat, (40, 30), t64(centres[:, 0]),
+                                          t64(centres[:, 1]), K_patch)
+    np.testing.assert_array_equal(valid.numpy(), ref_valid.all(axis=1))
+    v = valid.numpy()
+    assert v.sum() > 150
+    np.testing.assert_allclose(out.numpy()[v], ref[v], atol=1e-4)
+    # and the generic per-sample version agrees too
+    off = tg.patch_offset_tensor(K_patch, dtype=torch.float64)
+    out2, valid2 = tg.sample_patches(flat, (40, 30), t64(centres[:, 0]), t64(centres[:, 1]), off)
+    np.testing.assert_array_equal(valid2.numpy(), ref_valid)
+    np.testing.assert_allclose(out2.numpy()[ref_valid], ref[ref_valid], atol=1e-4)
+
+
+def test_patch_sampler_gradient_matches_finite_difference():
+    img = torch.from_numpy(RNG.integers(0, 256, size=(30, 30, 3), dtype=np.uint8).reshape(-1, 3))
+    u = torch.tensor([12.3, 15.7], dtype=torch.float64, requires_grad=True)
+    v = torch.tensor([14.2, 9.6], dtype=torch.float64, requires_grad=True)
+    w = torch.rand(2, 121, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+
+    def f(u, v):
+        p, _ = tg.sample_patches_window(img, (30, 30), u, v, 11)
+        return (p * w).sum()
+
+    f(u, v).backward()
+    eps = 1e-6
+    with torch.no_grad():
+        fd_u = (f(u + torch.tensor([eps, 0.0], dtype=torch.float64), v)
+                - f(u - torch.tensor([eps, 0.0], dtype=torch.float64), v)) / (2 * eps)
+    assert float(u.grad[0]) == pytest.approx(float(fd_u), rel=1e-6)
+
+
+def test_bundle_chain_matches_numpy_reproject(tmp_path):
+    """FrameData holds exactly the bundle's K and relative poses, and the torch
+    query->reference mapping equals numpy's reproject with them."""
+    path = tmp_path / "b.npz"
+    make_planes_bundle(path, num_frames=4, image_shape=(48, 36), depth_shape=(32, 24), seed=2)
+    b = load_bundle(path)
+    data = build_frame_data(b, [1, 2, 3], dtype=torch.float64)
+    for row, i in enumerate(data.frame_ids):
+        np.testing.assert_array_equal(data.K[row].numpy(), b.K[i])
+        np.testing.assert_allclose(data.T_qry_from_ref[row].numpy(), b.T_qry_from_ref(i), atol=0)
+    pix = RNG.uniform([3, 3], [32, 44], size=(100, 2))
+    z = RNG.uniform(0.3, 0.5, size=100)
+    T_ref_from_qry = invert_rigid(b.T_qry_from_ref(2))
+    uv_np, z_np = npproj.reproject(pix, z, b.K[2], T_ref_from_qry, b.K[0])
+    pts = tg.unproject(t64(pix[:, 0]), t64(pix[:, 1]), t64(z), data.K[2])
+    pr = tg.transform_points(data.T_ref_from_qry[2], pts)
+    u, v = tg.project(pr, data.K[0])
+    np.testing.assert_allclose(np.stack([u.numpy(), v.numpy()], -1), uv_np, atol=1e-9)
+    np.testing.assert_allclose(pr[:, 2].numpy(), z_np, atol=1e-12)
+
+
+def test_image_to_depth_grid_matches_depth_intrinsics(tmp_path):
+    from hndr_classic.geometry.camera import depth_grid_intrinsics
+
+    Kd = depth_grid_intrinsics(K, (480, 360), (256, 192))
+    pix = RNG.uniform([0, 0], [359, 479], size=(50, 2))
+    # the same ray in both grids
+    ud, vd = tg.image_to_depth_grid(t64(pix[:, 0]), t64(pix[:, 1]), (480, 360), (256, 192))
+    ray_img = npproj.unproject_jacobian_depth(pix, K)
+    ray_dep = npproj.unproject_jacobian_depth(np.stack([ud.numpy(), vd.numpy()], -1), Kd)
+    np.testing.assert_allclose(ray_img, ray_dep, atol=1e-12)
+
+
+def test_median_filter_matches_scipy():
+    x = RNG.normal(size=(37, 29)).astype(np.float32)
+    for k in (3, 5, 11):
+        out = median_filter(torch.from_numpy(x), k, rows_per_chunk=7).numpy()
+        ref = ndimage.median_filter(x, size=k, mode="mirror")
+        np.testing.assert_array_equal(out, ref)
+
+
+def test_positional_encoding_layout():
+    p = torch.tensor([[0.25, 0.5, 0.4]], dtype=torch.float64)
+    e = positional_encoding(p, 6, True)
+    assert e.shape == (1, 39)
+    np.testing.assert_allclose(e[0, :3].numpy(), p[0].numpy())
+    # frequency k, sin then cos, for each coordinate
+    k = 2
+    np.testing.assert_allclose(e[0, 3 + 6 * k : 3 + 6 * k + 3].numpy(),
+                               np.sin(2**k * np.pi * p[0].numpy()), atol=1e-12)
+    np.testing.assert_allclose(e[0, 6 + 6 * k : 6 + 6 * k + 3].numpy(),
+                               np.cos(2**k * np.pi * p[0].numpy()), atol=1e-12)
+    assert positional_encoding(p, 4, False).shape == (1, 24)

@@ -25,6 +25,7 @@ import json
 import multiprocessing as mp
 import os
 import re
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -133,7 +134,7 @@ def _peak_rss_mb() -> float:
     return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
 
 
-def execute_job(job: Job, out_npz: str, eval_frames=None) -> dict:
+def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = False) -> dict:
     """Run one job in this process: load, refine, save, evaluate.
 
     Parameters
@@ -144,6 +145,8 @@ def execute_job(job: Job, out_npz: str, eval_frames=None) -> dict:
     eval_frames : list of int, optional
         Frames for the photometric error (default all, whatever the job used, so
         that ablations are scored on the same footing).
+    show_progress : bool
+        Let the method draw its own progress bar (on the shared stderr).
 
     Returns
     -------
@@ -165,7 +168,7 @@ def execute_job(job: Job, out_npz: str, eval_frames=None) -> dict:
     request = RefineRequest(
         frames=list(job.frames) if job.frames is not None else None,
         preset=job.preset, overrides=dict(job.overrides), seed=job.seed,
-        device=job.device, progress=False,
+        device=job.device, progress=show_progress,
     )
     notes = []
     rss_before = _peak_rss_mb()
@@ -205,9 +208,9 @@ def execute_job(job: Job, out_npz: str, eval_frames=None) -> dict:
     }
 
 
-def _child_main(job: Job, out_npz: str, conn) -> None:
+def _child_main(job: Job, out_npz: str, conn, show_progress: bool = False) -> None:
     try:
-        rec = execute_job(job, out_npz)
+        rec = execute_job(job, out_npz, show_progress=show_progress)
     except HndrError as exc:
         rec = {"status": FAILED, "error": str(exc)}
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, never lost
@@ -217,7 +220,8 @@ def _child_main(job: Job, out_npz: str, conn) -> None:
     conn.close()
 
 
-def run_isolated(job: Job, out_npz: str, timeout_s: float | None = None) -> dict:
+def run_isolated(job: Job, out_npz: str, timeout_s: float | None = None,
+                 show_progress: bool = False) -> dict:
     """Run a job in a fresh spawn child and return its record.
 
     A child that dies without answering (segfault, out-of-memory kill) or exceeds
@@ -225,7 +229,7 @@ def run_isolated(job: Job, out_npz: str, timeout_s: float | None = None) -> dict
     """
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child_main, args=(job, out_npz, send), daemon=True)
+    proc = ctx.Process(target=_child_main, args=(job, out_npz, send, show_progress), daemon=True)
     proc.start()
     send.close()
     rec = None
@@ -405,12 +409,15 @@ class Harness:
             if (self.options.force and jid not in self._ran) or not self.is_done(j):
                 todo.append(j)
         bar = progress_bar(todo, desc="compare", unit="run", enable=self.options.progress)
-        for job in bar:
+        for k, job in enumerate(bar):
             if hasattr(bar, "set_postfix_str"):
                 label = f"{job.bundle_key}: {job.method}"
                 if job.variant:
                     label += f" ({job.ablation} {job.variant})"
                 bar.set_postfix_str(label)
+                # The method's own bar (children share stderr) replaces this line while
+                # it runs, so say once, above it, what is running.
+                bar.write(f"compare [{k + 1}/{len(todo)}] {label}", file=sys.stderr)
             self._run_one(job)
             self._ran.add(self.job_id(job))
         return [self.job_id(j) for j in jobs]
@@ -421,10 +428,11 @@ class Harness:
         out_npz = str(self.out_dir / rel)
         t0 = time.perf_counter()
         if self.options.isolate:
-            rec = run_isolated(job, out_npz, self.options.timeout_s)
+            rec = run_isolated(job, out_npz, self.options.timeout_s,
+                               show_progress=self.options.progress)
         else:
             try:
-                rec = execute_job(job, out_npz)
+                rec = execute_job(job, out_npz, show_progress=self.options.progress)
             except HndrError as exc:
                 rec = {"status": FAILED, "error": str(exc)}
         rec.update({

@@ -118,7 +118,7 @@ def _print_summary(res: dict, wall: float) -> None:
     print(f"done in {wall:.1f} s", file=sys.stderr)
 
 
-def default_demo_bundle(path) -> Path:
+def default_demo_bundle(path, progress: bool = True) -> Path:
     """Render the built-in demo scene (the synthetic tabletop at 1/4 scale).
 
     Falls back to the small analytic scene of :mod:`compare.tiny_scene` in a checkout
@@ -133,8 +133,12 @@ def default_demo_bundle(path) -> Path:
         warnings.warn("hndr_classic.synth is not available: using the small analytic scene")
         return write_tiny_bundle(path, num_frames=16, image_shape=(480, 360),
                                  depth_shape=(256, 192))
+    from tqdm.auto import tqdm
+
     cfg = SynthConfig(scene="tabletop", num_frames=30, scale=4, seed=0)
-    render_bundle(cfg, path)
+    with tqdm(total=cfg.num_frames, desc="render", unit="frame", file=sys.stderr,
+              leave=False, disable=not progress) as bar:
+        render_bundle(cfg, path, progress=lambda i: bar.update(1))
     return path
 
 
@@ -144,7 +148,7 @@ def _cmd_demo(args) -> int:
     bundle = out / "tabletop.npz"
     if not bundle.exists() or args.force:
         print(f"demo: rendering the default bundle to {bundle}", file=sys.stderr)
-        default_demo_bundle(bundle)
+        default_demo_bundle(bundle, progress=not args.quiet)
     available, missing = resolve_methods(["zavg", "classic", "neural"])
     options = CompareOptions(methods=list(available) or ["zavg"], preset="quick",
                              force=args.force, progress=not args.quiet)

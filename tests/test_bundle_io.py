@@ -21,7 +21,7 @@ from hndr_classic.bundle import (
 )
 from hndr_classic.errors import BundleError, HndrError
 
-from conftest import FLIP_YZ, rigid, rodrigues, save_members, tiny_members, truncate_file
+from conftest import rigid, rodrigues, save_members, tiny_members, truncate_file
 
 
 # ------------------------------------------------------------ independent bundle

@@ -1,0 +1,276 @@
+"""``refine_classic``: the explicit solver under the common method contract.
+
+Pipeline (docs/explicit-solver.md): load the config, compute ``Z_avg``, build grey
+image pyramids of every selected frame (streamed from the bundle one frame at a
+time, kept as uint8 at full resolution), run the discrete depth search on the
+coarsest level, then Levenberg-Marquardt with IRLS coarse to fine, carrying ``dz``
+and ``c`` up the pyramid.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import cv2
+import numpy as np
+
+from hndr_classic.bundle.reader import Bundle
+from hndr_classic.errors import HndrError
+from hndr_classic.explicit.config import ClassicConfig, load_config
+from hndr_classic.explicit.model import FrameGeometry, LevelProblem
+from hndr_classic.explicit.solver import (
+    LevelLog,
+    LevelState,
+    LevelWeights,
+    depth_search,
+    edge_weights,
+    solve_level,
+)
+from hndr_classic.lidar import select_frames, upsample_depth, z_avg_lowres
+from hndr_classic.result import DepthResult, RefineRequest
+
+#: Width of the full-resolution portrait image, the unit of pixel areas.
+FULL_WIDTH = 1440
+
+
+def level_shapes(shape, cfg: ClassicConfig) -> list[tuple[int, int]]:
+    """Pyramid shapes, finest (the image) first."""
+    H, W = shape
+    out = [(H, W)]
+    while len(out) < cfg.max_levels:
+        h, w = out[-1]
+        h2, w2 = (h + 1) // 2, (w + 1) // 2
+        if w2 < cfg.min_level_width or h2 < 8:
+            break
+        out.append((h2, w2))
+    return out
+
+
+def level_intrinsics(K: np.ndarray, shape, level_shape) -> np.ndarray:
+    """Intrinsics of an area-resized image (separate row and column scales)."""
+    sy = level_shape[0] / shape[0]
+    sx = level_shape[1] / shape[1]
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def grey(img_uint8: np.ndarray) -> np.ndarray:
+    """Mean of R, G, B in [0, 1] as float32 (the paper scales colours to [0, 1])."""
+    return (img_uint8.astype(np.float32).sum(axis=2) * np.float32(1.0 / (3 * 255.0)))
+
+
+class FrameCache:
+    """Grey pyramids of the selected frames, read from the bundle once each.
+
+    Level 0 (full resolution) is stored as uint16 grey in 1/(3*255) steps (the
+    exact R+G+B sum, 2 bytes per pixel) and converted to float32 only while a
+    frame is used; coarser levels are float32 (a quarter of the pixels each).
+    """
+
+    def __init__(self, bundle: Bundle, frames, shapes, bar=None):
+        self.shapes = shapes
+        self.store: dict[tuple[int, int], np.ndarray] = {}
+        for i in frames:
+            rgb = bundle.image(i)
+            s = rgb.astype(np.uint16).sum(axis=2, dtype=np.uint16)
+            self.store[(i, 0)] = s
+            g = s.astype(np.float32) * np.float32(1.0 / (3 * 255.0))
+            prev = g
+            for lv in range(1, len(shapes)):
+                h, w = shapes[lv]
+                prev = cv2.resize(prev, (w, h), interpolation=cv2.INTER_AREA)
+                self.store[(i, lv)] = prev
+            if bar is not None:
+                bar.update(1)
+
+    def get(self, i: int, level: int) -> np.ndarray:
+        a = self.store[(i, level)]
+        if level == 0:
+            return a.astype(np.float32) * np.float32(1.0 / (3 * 255.0))
+        return a
+
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.store.values())
+
+
+def _iterations(cfg: ClassicConfig, n_levels: int) -> list[int]:
+    # coarsest first: the coarsest level gets the first entry, the finest the last,
+    # levels in between the entries in between (the last repeated if too few)
+    it = list(cfg.iterations)
+    if n_levels == 1:
+        return [it[0]]
+    mid = [it[min(k, len(it) - 2)] if len(it) > 2 else it[0] for k in range(1, n_levels - 1)]
+    return [it[0]] + mid + [it[-1]]
+
+
+def _resize(x: np.ndarray, shape) -> np.ndarray:
+    return cv2.resize(np.asarray(x, np.float32), (shape[1], shape[0]),
+                      interpolation=cv2.INTER_LINEAR).astype(np.float64)
+
+
+def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:
+    """Refine the reference depth with the explicit offset + confidence fields.
+
+    Parameters
+    ----------
+    bundle : Bundle
+        A frame bundle (images and phone depth).
+    request : RefineRequest
+        ``frames`` (query subset), ``config_path`` (JSON of
+        :class:`~hndr_classic.explicit.config.ClassicConfig` fields), ``overrides``
+        (applied last), ``progress``.
+
+    Returns
+    -------
+    DepthResult
+        ``method="classic"``, ``depth`` and ``confidence`` (the field ``c``) at
+        image resolution; ``extras`` has per-level timings and objectives.
+    """
+    request = request or RefineRequest()
+    cfg = load_config(request.config_path, request.overrides)
+    if request.preset not in (None, "default"):
+        raise HndrError(f"preset: method 'classic' has no preset {request.preset!r} "
+                        "(use --config FILE)")
+    if not bundle.has_images:
+        raise HndrError(f"{bundle.path.name}: pose-only bundle has no images")
+    t_start = time.perf_counter()
+    qry = select_frames(bundle, request.frames)
+    if cfg.max_frames_per_pass is not None and len(qry) > cfg.max_frames_per_pass:
+        pick = np.linspace(0, len(qry) - 1, cfg.max_frames_per_pass).round().astype(int)
+        qry = [qry[k] for k in sorted(set(pick.tolist()))]
+    from hndr_classic.bundle.reader import require_parallax
+
+    require_parallax(bundle, [0] + qry)
+
+    shape = bundle.image_shape
+    shapes = level_shapes(shape, cfg)
+    n_levels = len(shapes)
+    iters = _iterations(cfg, n_levels)
+
+    t0 = time.perf_counter()
+    zavg_frames = None if request.frames is None else sorted(set(request.frames) | {0})
+    zlow, _ = z_avg_lowres(bundle, zavg_frames)
+    t_zavg = time.perf_counter() - t0
+
+    n_q = len(qry)
+    total = n_q + sum((it + 1) * n_q for it in iters)
+    if cfg.search and cfg.use_offsets:
+        total += (cfg.search_candidates + 1) * min(cfg.search_frames, n_q)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, desc="classic", unit="frame", file=sys.stderr,
+               dynamic_ncols=True, leave=False, disable=not request.progress)
+    bar.set_postfix_str("loading frames")
+    t0 = time.perf_counter()
+    cache = FrameCache(bundle, [0] + qry, shapes, bar=None)
+    bar.update(n_q)
+    t_load = time.perf_counter() - t0
+
+    K0 = bundle.K[0]
+    geoms = {lv: [] for lv in range(n_levels)}
+    for i in qry:
+        T = bundle.T_qry_from_ref(i)
+        for lv, s in enumerate(shapes):
+            geoms[lv].append(FrameGeometry.from_pose(
+                i, level_intrinsics(K0, shape, s), T, level_intrinsics(bundle.K[i], shape, s)))
+
+    # search frames: largest baselines first (deterministic)
+    base_mm = bundle.baselines_m()
+    order = sorted(range(n_q), key=lambda k: (-base_mm[qry[k]], qry[k]))
+    search_idx = sorted(order[: min(cfg.search_frames, n_q)])
+
+    logs: list[LevelLog] = []
+    state = None
+    accepted_frac = 0.0
+    for step, lv in enumerate(reversed(range(n_levels))):
+        s = shapes[lv]
+        if cfg.lidar_init == "constant_1m":
+            z_lidar = np.ones(s)
+        else:
+            z_lidar = upsample_depth(zlow, s).astype(np.float64)
+        I_ref = cache.get(0, lv)
+        area = (FULL_WIDTH / s[1]) ** 2 * (shape[1] / FULL_WIDTH) ** 0  # per 1440-px pixel
+        r = cfg.patch_size // 2
+        mask = np.zeros(s, bool)
+        b = max(cfg.border_px, 1)
+        mask[b:-b, b:-b] = True
+        problem = LevelProblem(
+            I_ref=I_ref, z_lidar=z_lidar, frames=geoms[lv],
+            get_image=(lambda i, lv=lv: cache.get(i, lv)),
+            patch_size=cfg.patch_size, patch_sigma=cfg.patch_sigma, area=area,
+            photo_mask=mask, robust=cfg.robust, robust_scale=cfg.robust_scale,
+            exact_sampling=(s[0] * s[1] <= cfg.exact_sampling_max_pixels),
+        )
+        wx, wy = edge_weights(I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
+        wts = LevelWeights(
+            alpha=cfg.alpha, beta=cfg.conf_prior_weight, lam=cfg.smooth_weight,
+            kappa=cfg.conf_kappa, conf_min=cfg.conf_min,
+            update_c=cfg.update_confidence and cfg.use_offsets,
+            max_step_px=cfg.max_step_px, lm_damping=cfg.lm_damping,
+            linear_solver=cfg.linear_solver, cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter,
+            depth_min=cfg.depth_min_m, wx=wx, wy=wy,
+        )
+        init_c = None
+        if state is None:
+            if cfg.use_offsets:
+                base = z_lidar.copy()
+            else:
+                base = np.full(s, float(np.median(z_lidar)))
+            z0 = base.copy()
+            if cfg.search and cfg.use_offsets:
+                bar.set_postfix_str(f"level {lv} depth search")
+                problem.calibrate_scale(z0)
+                sframes = [geoms[lv][k] for k in search_idx]
+                lo = hi = None
+                if cfg.lidar_init == "constant_1m":
+                    lo, hi = 0.15, 1.2
+                radius = cfg.search_window_px * s[1] / FULL_WIDTH * (FULL_WIDTH / shape[1])
+                z0, acc = depth_search(
+                    problem, z0, z_lidar, cfg.alpha, cfg.search_candidates, radius,
+                    cfg.search_margin_m, cfg.search_accept, sframes, lo=lo, hi=hi)
+                accepted_frac = float(acc.mean())
+                bar.update((cfg.search_candidates + 1) * len(sframes))
+            else:
+                acc = np.zeros(s, bool)
+            state = LevelState(dz=z0 - base, c=np.ones(s), base=base)
+            init_c = acc if wts.update_c else None
+        else:
+            z_prev = state.depth()
+            c_up = np.clip(_resize(state.c, s), cfg.conf_min, 1.0)
+            z_up = _resize(z_prev, s)
+            base = z_lidar.copy() if cfg.use_offsets else _resize(state.base, s)
+            if not wts.update_c:
+                c_up = np.ones(s)
+            state = LevelState(dz=(z_up - base) / c_up, c=c_up, base=base)
+        state, d, log = solve_level(problem, state, wts, iters[step], level=lv,
+                                    bar=bar, init_c=init_c)
+        if not wts.update_c:
+            state.c0 = state.c0 if state.c0 is not None else np.ones(s)
+        logs.append(log)
+    bar.close()
+
+    depth = state.depth().astype(np.float32)
+    conf = state.c if cfg.use_offsets else state.c0
+    runtime = time.perf_counter() - t_start
+    extras = {
+        "level_shapes": [list(shapes[lg.level]) for lg in logs],
+        "level_seconds": [lg.seconds for lg in logs],
+        "level_iterations": [lg.iterations for lg in logs],
+        "level_rejected": [lg.rejected for lg in logs],
+        "level_objective_start": [lg.objective[0] for lg in logs],
+        "level_objective_end": [lg.objective[-1] for lg in logs],
+        "zavg_seconds": t_zavg,
+        "load_seconds": t_load,
+        "search_accepted_fraction": accepted_frac,
+        "frames_used": len(qry),
+        "cache_mb": cache.nbytes() / 1e6,
+    }
+    out_cfg = cfg.to_dict()
+    out_cfg["frames_used"] = len(qry)
+    return DepthResult(depth, conf.astype(np.float32), "classic", runtime,
+                       config=out_cfg, extras=extras)

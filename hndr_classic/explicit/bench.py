@@ -1,0 +1,192 @@
+"""``hndr bench classic``: accuracy, photometric error, speed and memory of the
+explicit solver against ``Z_avg`` on synthetic bundles, and a scaling table.
+
+Each solver run happens in a child process so that its peak RSS is its own.
+Targets of issue 3 are printed next to the measurements:
+
+* GT mean absolute error <= 0.8 x Z_avg's (480x360, 30 frames) / 0.5 x (full, 120);
+* PE MSE no higher than Z_avg's;
+* time <= 10 s (480x360 x 30) / 120 s and 3 GB RSS (1920x1440 x 120).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SCENES = ("relief", "tabletop", "motorcycle")
+
+
+def _child(bundle_path: str, out_path: str, overrides: str, frames: str) -> int:
+    """Run one refine in this (child) process and print a JSON line."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.lidar import refine_zavg
+    from hndr_classic.result import RefineRequest, save_result
+
+    b = load_bundle(bundle_path)
+    fr = None if frames == "all" else list(range(int(frames)))
+    req = RefineRequest(frames=fr, overrides=json.loads(overrides), progress=False)
+    t0 = time.perf_counter()
+    za = refine_zavg(b, RefineRequest(frames=fr))
+    t_z = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = refine_classic(b, req)
+    wall = time.perf_counter() - t0
+    save_result(out_path, res)
+    np.save(out_path + ".zavg.npy", za.depth)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MB (Linux: KiB)
+    print(json.dumps({"wall_s": wall, "zavg_s": t_z, "rss_mb": rss,
+                      "extras": {k: v for k, v in res.extras.items()}}))
+    return 0
+
+
+def _run_child(bundle, out, overrides, frames, threads):
+    env = dict(os.environ)
+    if threads:
+        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env[k] = str(threads)
+    cmd = [sys.executable, "-m", "hndr_classic.explicit.bench", "--_child", str(bundle),
+           str(out), json.dumps(overrides), str(frames)]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if r.returncode != 0:
+        raise RuntimeError(f"child failed on {bundle}:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _textureless_mask(img_grey: np.ndarray) -> np.ndarray:
+    import cv2
+
+    gx = cv2.Sobel(img_grey, cv2.CV_32F, 1, 0) / 8
+    gy = cv2.Sobel(img_grey, cv2.CV_32F, 0, 1) / 8
+    e = cv2.GaussianBlur(gx * gx + gy * gy, (0, 0), 3)
+    return e < (0.004 ** 2)
+
+
+def evaluate(bundle_path, out_path, frames="all") -> dict:
+    """GT and PE metrics of Z_avg, classic and the true depth."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.explicit.api import grey
+    from hndr_classic.metrics import depth_metrics, evaluation_mask
+    from hndr_classic.photometric import photometric_error
+    from hndr_classic.result import load_depth_file
+
+    b = load_bundle(bundle_path)
+    fr = None if frames == "all" else list(range(int(frames)))
+    d_c = load_depth_file(out_path)
+    d_z = np.load(str(out_path) + ".zavg.npy")
+    out = {}
+    for name, d in (("zavg", d_z), ("classic", d_c), ("gt", b.gt_depth)):
+        pe = photometric_error(b, np.nan_to_num(d, nan=1.0), frames=fr)
+        out[f"{name}_pe_mse"] = pe.mse
+        if b.gt_depth is not None and name != "gt":
+            m = depth_metrics(d, b.gt_depth)
+            out[f"{name}_gt_mae_mm"] = m["gt_mae_mm"]
+    if b.gt_depth is not None:
+        flat = _textureless_mask(grey(b.image(0))) & evaluation_mask(b.gt_depth)
+        if flat.sum() > 100:
+            err_c = np.abs(d_c - b.gt_depth)[flat].mean() * 1e3
+            err_z = np.abs(d_z - b.gt_depth)[flat].mean() * 1e3
+            out["textureless_px"] = int(flat.sum())
+            out["textureless_excess_mm"] = float(err_c - err_z)
+    return out
+
+
+def _ensure_bundle(work: Path, scene: str, frames: int, scale: int, seed: int) -> Path:
+    path = work / f"{scene}_f{frames}_s{scale}_seed{seed}.npz"
+    if not path.exists():
+        r = subprocess.run([sys.executable, "-m", "compare.cli", "synth", "--scene", scene,
+                            "--frames", str(frames), "--seed", str(seed), "--scale",
+                            str(scale), "--out", str(path), "--no-progress"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"hndr synth failed: {r.stderr[-1000:]}")
+    return path
+
+
+def main(argv=None) -> int:
+    if argv and argv[0] == "--_child":
+        return _child(*argv[1:5])
+    ap = argparse.ArgumentParser(prog="hndr bench classic", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bundles", nargs="*", help="bundles to use (default: synthesise)")
+    ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--frames", type=int, default=30, help="frames of synthesised bundles")
+    ap.add_argument("--scale", type=int, default=4, help="1, 2 or 4 (480x360)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work-dir", default="/tmp/hndr_bench", help="bundles and outputs")
+    ap.add_argument("--config", default=None, help="JSON of ClassicConfig fields")
+    ap.add_argument("--threads", type=int, default=2, help="BLAS/OpenMP threads of the runs")
+    ap.add_argument("--table", action="store_true",
+                    help="also time frame counts 8/15/all on the first bundle and "
+                         "the scales given by --table-scales")
+    ap.add_argument("--table-scales", default="4", help="comma list, e.g. 4,2")
+    ap.add_argument("--json", default=None, help="write all numbers to this file")
+    args = ap.parse_args(argv)
+
+    work = Path(args.work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    overrides = json.loads(Path(args.config).read_text()) if args.config else {}
+    bundles = [Path(p) for p in args.bundles]
+    if not bundles:
+        bundles = [_ensure_bundle(work, s, args.frames, args.scale, args.seed)
+                   for s in args.scenes.split(",")]
+    rows = []
+    for bp in bundles:
+        out = work / f"{bp.stem}.classic.npz"
+        run = _run_child(bp, out, overrides, "all", args.threads)
+        ev = evaluate(bp, out)
+        row = {"bundle": bp.name, **run, **ev}
+        rows.append(row)
+    full = any("s1" in r["bundle"] for r in rows)
+    mae_target = 0.5 if full else 0.8
+    t_target = 120.0 if full else 10.0
+    print(f"\n{'bundle':34s} {'zavg mm':>8s} {'classic':>8s} {'ratio':>6s} {'PE zavg':>8s} "
+          f"{'PE cls':>8s} {'PE gt':>8s} {'flat+mm':>7s} {'t zavg':>7s} {'t cls':>7s} "
+          f"{'x zavg':>7s} {'RSS MB':>7s}")
+    for r in rows:
+        ratio = r.get("classic_gt_mae_mm", np.nan) / r.get("zavg_gt_mae_mm", np.nan)
+        r["mae_ratio"] = ratio
+        r["meets_mae"] = bool(ratio <= mae_target)
+        r["meets_pe"] = bool(r["classic_pe_mse"] <= r["zavg_pe_mse"])
+        r["meets_time"] = bool(r["wall_s"] <= t_target)
+        print(f"{r['bundle']:34s} {r.get('zavg_gt_mae_mm', np.nan):8.3f} "
+              f"{r.get('classic_gt_mae_mm', np.nan):8.3f} {ratio:6.2f} {r['zavg_pe_mse']:8.3f} "
+              f"{r['classic_pe_mse']:8.3f} {r['gt_pe_mse']:8.3f} "
+              f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
+              f"{r['wall_s']:7.2f} {r['wall_s'] / max(r['zavg_s'], 1e-9):7.1f} "
+              f"{r['rss_mb']:7.0f}")
+    print(f"targets: mae ratio <= {mae_target}, PE classic <= PE zavg, time <= {t_target} s"
+          + (", RSS <= 3000 MB" if full else ""))
+    for r in rows:
+        print(f"  {r['bundle']}: mae {'OK' if r['meets_mae'] else 'MISS'}, "
+              f"PE {'OK' if r['meets_pe'] else 'MISS'}, time {'OK' if r['meets_time'] else 'MISS'}")
+    table = []
+    if args.table:
+        print("\nscaling (first scene): frames x resolution -> classic wall s (Z_avg s)")
+        scene = args.scenes.split(",")[0]
+        for sc in [int(s) for s in args.table_scales.split(",")]:
+            bp = bundles[0] if (args.bundles or sc == args.scale) else _ensure_bundle(
+                work, scene, args.frames, sc, args.seed)
+            for nf in (8, 15, "all"):
+                run = _run_child(bp, work / f"table_{sc}_{nf}.npz", overrides, nf, args.threads)
+                table.append({"scale": sc, "frames": nf, "wall_s": run["wall_s"],
+                              "zavg_s": run["zavg_s"], "rss_mb": run["rss_mb"]})
+                print(f"  scale {sc} ({1920 // sc}x{1440 // sc}) frames {nf!s:>4}: "
+                      f"{run['wall_s']:7.2f} s ({run['zavg_s']:.2f}), RSS {run['rss_mb']:.0f} MB")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "table": table}, indent=1,
+                                              default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,289 @@
+"""Typed configuration of the explicit solver (``hndr refine --method classic``).
+
+Every weight of the objective (docs/explicit-solver.md) and every solver knob lives
+in :class:`ClassicConfig` with a documented default. A JSON file (``--config FILE``)
+holds any subset of the fields; unknown keys, wrong types and out-of-range values are
+rejected with a :class:`~hndr_classic.errors.ConfigError` naming the key.
+``RefineRequest.overrides`` are applied last (the comparison harness uses them for
+ablations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from hndr_classic.errors import ConfigError
+
+
+@dataclass
+class ClassicConfig:
+    """All settings of the explicit solver.
+
+    Units: photometric residuals are grey values in [0, 1] (mean of R, G, B, as
+    the paper's loss uses colours scaled to [0, 1]), patch energies are Gaussian-
+    weighted mean squares of those (weights sum to one, the paper's patch MSE) and
+    are averaged over query frames; depths and offsets are metres. So ``alpha`` has
+    the paper's meaning: loss = photometric MSE + alpha * (depth offset in m)^2.
+
+    Attributes
+    ----------
+    patch_size : int
+        Side ``K`` of the Gaussian-weighted patch (paper: 11). Odd.
+    patch_sigma : float or None
+        Gaussian standard deviation in pixels; ``None`` = ``K / 5`` (paper's code).
+    alpha : float
+        Weight of the LiDAR term ``alpha * (z - Z_lidar)^2`` (paper: 0.01).
+    robust : str
+        Robust loss on each per-frame patch energy: ``"cauchy"`` (default),
+        ``"huber"`` or ``"none"``.
+    robust_scale : float
+        Scale of the robust loss relative to the median patch energy of the level
+        at its start: ``s^2 = robust_scale * median(P)``.
+    smooth_weight : float
+        Weight ``lambda_s`` of the edge-aware smoothness of ``dz``
+        (per neighbour pair, per full-resolution pixel area; 1/m^2).
+    smooth_edge_tau : float
+        Grey-value difference (in [0, 1]) at which the smoothness weight of a pixel
+        pair has dropped to ``1/e`` (``w = exp(-|dI| / tau)``).
+    smooth_min_weight : float
+        Floor of the edge-aware weight, so that every pixel stays connected.
+    conf_prior_weight : float
+        Weight ``beta`` of the prior ``beta * (c - c0)^2`` pulling the confidence
+        toward its texture-derived initialisation ``c0``.
+    conf_kappa : float
+        ``c0 = H / (H + kappa)`` where ``H`` is the photometric depth information
+        (Gauss-Newton curvature, 1/m^2): textureless pixels get ``c0 -> 0``.
+    conf_min : float
+        Lower bound of ``c`` (keeps ``dz`` well defined).
+    update_confidence : bool
+        Optimise ``c`` (alternating with ``dz``); ``False`` keeps ``c = c0``.
+    use_offsets : bool
+        ``True``: unknowns are offsets to the LiDAR depth, ``z = Z_lidar + c dz``.
+        ``False`` (ablation "direct depth"): ``z = z_const + dz`` with ``c = 1``,
+        initialised at a constant depth (the median of ``Z_lidar``), no search.
+    lidar_init : str
+        ``"zavg"`` (the paper's Z_avg) or ``"constant_1m"`` (ablation "no LiDAR":
+        Z_lidar = 1 m everywhere; combine with ``alpha = 0``).
+    min_level_width : int
+        The coarsest pyramid level is the first whose width is below twice this.
+    max_levels : int
+        At most this many pyramid levels.
+    iterations : list of int
+        Gauss-Newton iterations per level, coarsest first; with fewer levels the
+        last entries are used (the finest level always gets the last entry).
+    max_step_px : float
+        Trust region: a step moves no pixel by more than this in any query image.
+    lm_damping : float
+        Initial Levenberg-Marquardt damping (relative to the diagonal).
+    cg_tol : float
+        Relative residual tolerance of the sparse linear solves.
+    cg_maxiter : int
+        Iteration cap of the sparse linear solves.
+    linear_solver : str
+        ``"cg"`` (Jacobi-preconditioned conjugate gradients), ``"amg"`` (pyamg
+        smoothed aggregation as CG preconditioner) or ``"direct"`` (SuperLU).
+    search : bool
+        Run the discrete depth search before the continuous refinement.
+    search_candidates : int
+        Number of depth hypotheses per pixel.
+    search_window_px : float
+        Radius (full-resolution pixels) of the min/max filter of ``Z_lidar`` that
+        spans the hypothesis range.
+    search_margin_m : float
+        Range widened by this much on each side (metres), plus 2 % of depth.
+    search_frames : int
+        Query frames used by the search (largest baselines first).
+    search_accept : float
+        A hypothesis replaces the LiDAR depth only if it lowers the pixel's cost
+        by more than ``search_accept * s^2``.
+    max_frames_per_pass : int or None
+        Cap on query frames in each Gauss-Newton pass (``None`` = all).
+    border_px : int
+        Pixels nearer than this to the image edge get no photometric term
+        (their patches leave the image).
+    exact_sampling_max_pixels : int
+        Levels with at most this many pixels use exact float bilinear sampling;
+        larger ones use ``cv2.remap`` (1/32 px coordinate quantisation).
+    depth_min_m : float
+        Clamp of the refined depth (the paper's code clamps at 0.05 m).
+    """
+
+    patch_size: int = 11
+    patch_sigma: float | None = None
+    alpha: float = 0.01
+    robust: str = "cauchy"
+    robust_scale: float = 4.0
+    smooth_weight: float = 100.0
+    smooth_edge_tau: float = 0.05
+    smooth_min_weight: float = 0.05
+    conf_prior_weight: float = 1e-3
+    conf_kappa: float = 0.01
+    conf_min: float = 0.01
+    update_confidence: bool = True
+    use_offsets: bool = True
+    lidar_init: str = "zavg"
+    min_level_width: int = 90
+    max_levels: int = 4
+    iterations: list = field(default_factory=lambda: [8, 5, 3, 2])
+    max_step_px: float = 0.5
+    lm_damping: float = 1e-3
+    cg_tol: float = 1e-3
+    cg_maxiter: int = 200
+    linear_solver: str = "cg"
+    search: bool = True
+    search_candidates: int = 16
+    search_window_px: float = 40.0
+    search_margin_m: float = 0.003
+    search_frames: int = 12
+    search_accept: float = 0.1
+    max_frames_per_pass: int | None = None
+    border_px: int = 0
+    exact_sampling_max_pixels: int = 400_000
+    depth_min_m: float = 0.05
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_CHOICES = {
+    "robust": ("cauchy", "huber", "none"),
+    "lidar_init": ("zavg", "constant_1m"),
+    "linear_solver": ("cg", "amg", "direct"),
+}
+_POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
+             "cg_tol", "depth_min_m"}
+_NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
+           "lm_damping", "search_margin_m", "search_window_px", "search_accept"}
+_MIN_INT = {"min_level_width": 8, "max_levels": 1, "cg_maxiter": 1,
+            "search_candidates": 2, "search_frames": 1, "border_px": 0,
+            "exact_sampling_max_pixels": 0}
+
+
+def _type_name(f) -> str:
+    return str(f.type)
+
+
+def _coerce(name: str, value, default):
+    """Check one field's type; returns the (possibly converted) value."""
+    if name == "patch_sigma":
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number or null, got {value!r}")
+        return float(value)
+    if name == "max_frames_per_pass":
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}: expected an integer or null, got {value!r}")
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)) or not value or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value
+        ):
+            raise ConfigError(f"{name}: expected a non-empty list of integers >= 0, got {value!r}")
+        return list(value)
+    return value
+
+
+def validate(cfg: ClassicConfig) -> ClassicConfig:
+    """Range checks of every field; raises :class:`ConfigError` naming the key."""
+    defaults = ClassicConfig()
+    for f in fields(cfg):
+        setattr(cfg, f.name, _coerce(f.name, getattr(cfg, f.name), getattr(defaults, f.name)))
+    if cfg.patch_size < 1 or cfg.patch_size % 2 != 1:
+        raise ConfigError(f"patch_size: must be a positive odd integer, got {cfg.patch_size}")
+    if cfg.patch_sigma is not None and not cfg.patch_sigma > 0:
+        raise ConfigError(f"patch_sigma: must be positive, got {cfg.patch_sigma}")
+    for key, choices in _CHOICES.items():
+        if getattr(cfg, key) not in choices:
+            raise ConfigError(
+                f"{key}: must be one of {', '.join(choices)}, got {getattr(cfg, key)!r}"
+            )
+    for key in _POSITIVE:
+        v = getattr(cfg, key)
+        if not (v > 0 and v == v and v != float("inf")):
+            raise ConfigError(f"{key}: must be a positive finite number, got {v}")
+    for key in _NONNEG:
+        v = getattr(cfg, key)
+        if not (v >= 0 and v != float("inf")):
+            raise ConfigError(f"{key}: must be a finite number >= 0, got {v}")
+    for key, lo in _MIN_INT.items():
+        if getattr(cfg, key) < lo:
+            raise ConfigError(f"{key}: must be >= {lo}, got {getattr(cfg, key)}")
+    if not 0 < cfg.conf_min <= 1:
+        raise ConfigError(f"conf_min: must be in (0, 1], got {cfg.conf_min}")
+    if cfg.max_frames_per_pass is not None and cfg.max_frames_per_pass < 1:
+        raise ConfigError(f"max_frames_per_pass: must be >= 1 or null, got {cfg.max_frames_per_pass}")
+    if cfg.smooth_min_weight > 1:
+        raise ConfigError(f"smooth_min_weight: must be <= 1, got {cfg.smooth_min_weight}")
+    return cfg
+
+
+def apply_fields(cfg: ClassicConfig, values: dict, source: str) -> ClassicConfig:
+    """Set fields from a mapping, rejecting unknown keys.
+
+    Parameters
+    ----------
+    cfg : ClassicConfig
+    values : dict
+    source : str
+        Where the values come from, named in error messages.
+    """
+    if not isinstance(values, dict):
+        raise ConfigError(f"{source}: expected a JSON object of config fields")
+    known = {f.name for f in fields(ClassicConfig)}
+    for key, value in values.items():
+        if key not in known:
+            close = [k for k in known if k.split("_")[0] == str(key).split("_")[0]]
+            hint = f" (did you mean {', '.join(sorted(close))}?)" if close else ""
+            raise ConfigError(f"{key}: unknown config field in {source}{hint}")
+        setattr(cfg, key, value)
+    return validate(cfg)
+
+
+def load_config(path=None, overrides: dict | None = None) -> ClassicConfig:
+    """Defaults, then a JSON file, then overrides; validated.
+
+    Parameters
+    ----------
+    path : path-like, optional
+        JSON file holding an object of :class:`ClassicConfig` fields.
+    overrides : dict, optional
+
+    Returns
+    -------
+    ClassicConfig
+    """
+    cfg = ClassicConfig()
+    if path is not None:
+        p = Path(path)
+        if not p.exists():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            values = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        cfg = apply_fields(cfg, values, str(p.name))
+    if overrides:
+        cfg = apply_fields(cfg, dict(overrides), "overrides")
+    return validate(cfg)

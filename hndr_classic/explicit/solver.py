@@ -1,0 +1,364 @@
+"""Gauss-Newton / Levenberg-Marquardt solver of the explicit objective on one level,
+and the discrete depth search that precedes it.
+
+Objective of a level (docs/explicit-solver.md), unknowns ``dz``, ``c`` per pixel,
+``z = base + c dz`` (``base = Z_lidar`` with offsets, a constant without)::
+
+    E = a sum_x [ F(x; z) + alpha (z - Z_lidar)^2 + beta (c - c0)^2 ]
+        + lambda_s sum_(x,y) w_xy (dz_x - dz_y)^2
+
+``F`` is the frame-averaged robust patch energy (:class:`~.model.LevelProblem`).
+Each iteration streams the frames once (IRLS weights and Gauss-Newton terms at the
+current depth), solves the sparse ``dz`` system (diagonal + weighted Laplacian),
+then updates ``c`` in closed form per pixel. A step that raises ``E`` is rejected
+at the next pass and retried with more damping.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy import ndimage
+
+from hndr_classic.explicit.model import LevelProblem
+
+
+# ------------------------------------------------------------------ smoothness
+def edge_weights(I_ref: np.ndarray, tau: float, w_min: float):
+    """Edge-aware weights of horizontal and vertical neighbour pairs.
+
+    ``w = max(exp(-|I_x - I_y| / tau), w_min)``: depth may jump where the image
+    does (depth edges are almost always image edges), while the floor keeps every
+    pixel connected so textureless regions are interpolated.
+
+    Returns
+    -------
+    wx : (H, W-1) float64 array
+    wy : (H-1, W) float64 array
+    """
+    I = I_ref.astype(np.float64)
+    wx = np.maximum(np.exp(-np.abs(I[:, 1:] - I[:, :-1]) / tau), w_min)
+    wy = np.maximum(np.exp(-np.abs(I[1:] - I[:-1]) / tau), w_min)
+    return wx, wy
+
+
+def laplacian(wx: np.ndarray, wy: np.ndarray) -> sp.csr_matrix:
+    """Weighted graph Laplacian ``L`` with ``x^T L x = sum w (x_i - x_j)^2``."""
+    H, W = wy.shape[0] + 1, wx.shape[1] + 1
+    idx = np.arange(H * W).reshape(H, W)
+    i = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
+    j = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+    w = np.concatenate([wx.ravel(), wy.ravel()])
+    n = H * W
+    A = sp.coo_matrix((w, (i, j)), shape=(n, n))
+    A = A + A.T
+    d = np.asarray(A.sum(axis=1)).ravel()
+    return (sp.diags(d) - A).tocsr()
+
+
+def smooth_energy(dz: np.ndarray, wx, wy) -> float:
+    return float((wx * (dz[:, 1:] - dz[:, :-1]) ** 2).sum()
+                 + (wy * (dz[1:] - dz[:-1]) ** 2).sum())
+
+
+def solve_sparse(L, diag, rhs, x0, method: str, tol: float, maxiter: int):
+    """Solve ``(diag(d) + L) x = rhs``.
+
+    ``cg``: conjugate gradients with a Jacobi preconditioner, warm-started;
+    ``amg``: pyamg smoothed aggregation as preconditioner; ``direct``: SuperLU.
+    """
+    A = (L + sp.diags(diag)).tocsr()
+    if method == "direct":
+        return spla.spsolve(A.tocsc(), rhs), 0
+    if method == "amg":
+        import pyamg
+
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500)
+        x = ml.solve(rhs, x0=x0, tol=tol, maxiter=maxiter, accel="cg")
+        return x, 0
+    return pcg_jacobi(A, rhs, x0, tol, maxiter)
+
+
+def _dot(a, b) -> float:
+    # elementwise product + sum instead of BLAS ``dot``: a multi-threaded OpenBLAS
+    # level-1 call on a loaded 2-core machine was measured 4000x slower
+    return float(np.add.reduce(a * b))
+
+
+def pcg_jacobi(A, b, x0, tol: float, maxiter: int):
+    """Conjugate gradients with a Jacobi preconditioner on a SPD sparse matrix.
+
+    Returns ``(x, iterations)``; stops at ``|r| <= tol |b|``.
+    """
+    inv_d = 1.0 / np.maximum(A.diagonal(), 1e-30)
+    x = np.array(x0, dtype=np.float64, copy=True)
+    r = b - A @ x
+    bnorm = np.sqrt(_dot(b, b))
+    if bnorm == 0:
+        return x, 0
+    z = inv_d * r
+    p = z.copy()
+    rz = _dot(r, z)
+    for k in range(maxiter):
+        if np.sqrt(_dot(r, r)) <= tol * bnorm:
+            return x, k
+        Ap = A @ p
+        alpha = rz / _dot(p, Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        z = inv_d * r
+        rz_new = _dot(r, z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, maxiter
+
+
+# ------------------------------------------------------------------ state
+@dataclass
+class LevelState:
+    """Unknowns and fixed fields of one level.
+
+    Attributes
+    ----------
+    dz, c : (H, W) float64 arrays
+    base : (H, W) float64 array
+        ``z = base + c dz``.
+    c0 : (H, W) float64 array or None
+        Confidence prior (texture-derived, set on the first pass of the level).
+    """
+
+    dz: np.ndarray
+    c: np.ndarray
+    base: np.ndarray
+    c0: np.ndarray | None = None
+
+    def depth(self) -> np.ndarray:
+        return self.base + self.c * self.dz
+
+
+@dataclass
+class LevelWeights:
+    """Weights of the level objective (copied from :class:`ClassicConfig`)."""
+
+    alpha: float
+    beta: float
+    lam: float
+    kappa: float
+    conf_min: float
+    update_c: bool
+    max_step_px: float
+    lm_damping: float
+    linear_solver: str = "cg"
+    cg_tol: float = 1e-3
+    cg_maxiter: int = 200
+    depth_min: float = 0.05
+    wx: np.ndarray | None = None
+    wy: np.ndarray | None = None
+
+
+def objective(problem: LevelProblem, st: LevelState, wts: LevelWeights, F: np.ndarray):
+    """Value of the level objective given the per-pixel data energy ``F``."""
+    z = st.depth()
+    a = problem.area
+    lid = wts.alpha * (z - problem.z_lidar) ** 2
+    pri = wts.beta * (st.c - st.c0) ** 2 if st.c0 is not None else 0.0
+    return float(a * (F + lid + pri).sum() + wts.lam * smooth_energy(st.dz, wts.wx, wts.wy))
+
+
+def conf_prior(H: np.ndarray, kappa: float, conf_min: float) -> np.ndarray:
+    """Texture-derived confidence ``c0 = H / (H + kappa)`` (clipped to [c_min, 1]).
+
+    ``H`` is the frame-averaged Gauss-Newton curvature of the photometric term
+    w.r.t. depth: how strongly the images pin depth at the pixel.
+    """
+    return np.clip(H / (H + kappa), conf_min, 1.0)
+
+
+def gn_step(problem, st: LevelState, d, wts: LevelWeights, L, mu: float):
+    """One damped Gauss-Newton step for ``dz`` then the closed-form ``c`` update.
+
+    Returns the new state (the input is not modified).
+    """
+    a = problem.area
+    c = st.c
+    z_old = st.depth()
+    b0 = st.base - problem.z_lidar
+    lid = wts.alpha
+    # d E / d dz = 2 a [g c + alpha c (c dz + b0)] + 2 lam L dz   (halved below)
+    Dd = a * (d.H * c * c + lid * c * c)
+    diag = Dd * (1.0 + mu) + a * 1e-9
+    rhs = -(a * (d.g * c + lid * c * (c * st.dz + b0))).ravel() - wts.lam * (L @ st.dz.ravel())
+    delta, _ = solve_sparse(wts.lam * L, diag.ravel(), rhs, np.zeros(rhs.size),
+                            wts.linear_solver, wts.cg_tol, wts.cg_maxiter)
+    delta = delta.reshape(st.dz.shape)
+    # trust region: no pixel moves by more than max_step_px in any query image
+    step_z = c * delta
+    lim = wts.max_step_px / np.maximum(d.dmax, 1e-6)
+    scale = np.minimum(1.0, lim / np.maximum(np.abs(step_z), 1e-30))
+    dz_new = st.dz + delta * scale
+    c_new = c
+    if wts.update_c and st.c0 is not None:
+        # minimise over c (per pixel, linearised data term around z_old):
+        # H (base + c dz - z_old)^2 + 2 g (base + c dz - z_old)
+        #   + alpha (c dz + b0)^2 + beta (c - c0)^2
+        o = z_old - st.base
+        num = d.H * dz_new * o - d.g * dz_new - lid * dz_new * b0 + wts.beta * st.c0
+        den = (d.H + lid) * dz_new**2 + wts.beta
+        c_new = np.clip(num / np.maximum(den, 1e-30), wts.conf_min, 1.0)
+        # keep the depth step within the trust region too
+        dzs = (c_new * dz_new + st.base) - z_old
+        ok = np.abs(dzs) * d.dmax <= wts.max_step_px * 1.0001
+        c_new = np.where(ok, c_new, c)
+    new = LevelState(dz_new, c_new, st.base, st.c0)
+    zn = new.depth()
+    too_near = zn < wts.depth_min
+    if too_near.any():
+        new.dz = np.where(too_near, (wts.depth_min - st.base) / np.maximum(new.c, 1e-6), new.dz)
+    return new
+
+
+@dataclass
+class LevelLog:
+    level: int
+    shape: tuple
+    iterations: int = 0
+    objective: list = field(default_factory=list)
+    seconds: float = 0.0
+    accepted: int = 0
+    rejected: int = 0
+
+
+def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterations: int,
+                level: int = 0, frames=None, bar=None, log: LevelLog | None = None,
+                init_c=None):
+    """Levenberg-Marquardt iterations with IRLS on one level.
+
+    Parameters
+    ----------
+    problem : LevelProblem
+    st : LevelState
+        Initial state; ``st.c0`` is set from the first pass when ``None``.
+    wts : LevelWeights
+    iterations : int
+        Number of data passes (each is one Gauss-Newton linearisation).
+    frames : list of FrameGeometry, optional
+        Frames per pass (default all).
+    bar : tqdm or None
+        Progress bar, updated once per frame with level / iteration / objective.
+    init_c : (H, W) bool array, optional
+        Initialise ``c`` from its prior ``c0`` (1 where ``init_c``) on the first
+        pass, keeping the depth (coarsest level).
+
+    Returns
+    -------
+    st : LevelState
+    d : DataTerms
+        Data terms at the returned state.
+    log : LevelLog
+    """
+    t0 = time.perf_counter()
+    log = log or LevelLog(level, problem.shape)
+    if wts.wx is None:
+        raise ValueError("LevelWeights.wx/wy must be set")
+    L = laplacian(wts.wx, wts.wy)
+    mu = wts.lm_damping
+
+    def tick():
+        if bar is not None:
+            bar.update(1)
+
+    d = problem.data_terms(st.depth(), frames, progress=tick)
+    if st.c0 is None:
+        st.c0 = conf_prior(d.H, wts.kappa, wts.conf_min)
+        if wts.update_c and init_c is not None:
+            # keep z, move the confidence to its prior (1 where the search moved z)
+            z = st.depth()
+            st.c = np.where(init_c, 1.0, st.c0)
+            st.dz = (z - st.base) / st.c
+    E = objective(problem, st, wts, d.F)
+    log.objective.append(E)
+    for it in range(iterations):
+        if bar is not None:
+            bar.set_postfix_str(f"level {level} it {it} E/px {E / st.dz.size:.4g}")
+        cand = gn_step(problem, st, d, wts, L, mu)
+        dn = problem.data_terms(cand.depth(), frames, progress=tick)
+        En = objective(problem, cand, wts, dn.F)
+        log.iterations += 1
+        if En <= E:
+            st, d, E = cand, dn, En
+            mu = max(mu / 3.0, 1e-6)
+            log.accepted += 1
+        else:
+            mu = mu * 10.0 if mu > 0 else 1e-2
+            log.rejected += 1
+        log.objective.append(E)
+    log.seconds += time.perf_counter() - t0
+    return st, d, log
+
+
+# ------------------------------------------------------------------ search
+def depth_search(problem: LevelProblem, z_init: np.ndarray, z_lidar: np.ndarray,
+                 alpha: float, candidates: int, radius_px: float, margin_m: float,
+                 accept: float, frames=None, lo=None, hi=None):
+    """Discrete search over the depths found in each pixel's neighbourhood.
+
+    Near depth edges the blurred LiDAR depth mixes foreground and background, so
+    the continuous refinement (whose basin is a fraction of a pixel of parallax)
+    would start centimetres off. For each pixel the hypotheses span
+    ``[min_r Z, max_r Z]`` (min/max filter of the LiDAR depth over a radius ``r``)
+    widened by ``margin_m + 2 %``, uniformly; every hypothesis is scored with the
+    frame-averaged robust patch energy plus the LiDAR term, and the best one
+    replaces ``z_init`` where it beats ``z_init``'s cost by more than
+    ``accept * s^2``.
+
+    Returns
+    -------
+    z : (H, W) float64 array
+    accepted : (H, W) bool array
+    """
+    if lo is None or hi is None:
+        r = max(1, int(round(radius_px)))
+        size = 2 * r + 1
+        lo = ndimage.minimum_filter(z_lidar, size=size, mode="nearest")
+        hi = ndimage.maximum_filter(z_lidar, size=size, mode="nearest")
+        lo = np.minimum(lo, z_init) * 0.98 - margin_m
+        hi = np.maximum(hi, z_init) * 1.02 + margin_m
+    lo = np.broadcast_to(np.asarray(lo, np.float64), z_init.shape)
+    hi = np.broadcast_to(np.asarray(hi, np.float64), z_init.shape)
+    base_cost = problem.patch_cost(z_init, frames) + alpha * (z_init - z_lidar) ** 2
+    best = base_cost.copy()
+    best_z = np.asarray(z_init, np.float64).copy()
+    costs = []
+    for m in range(candidates):
+        zm = lo + (hi - lo) * (m / (candidates - 1))
+        cm = problem.patch_cost(zm, frames) + alpha * (zm - z_lidar) ** 2
+        costs.append(cm)
+        better = cm < best
+        best = np.where(better, cm, best)
+        best_z = np.where(better, zm, best_z)
+    # sub-hypothesis refinement: parabola through the best and its neighbours
+    costs = np.stack(costs)
+    k = np.argmin(costs, axis=0)
+    kk = np.clip(k, 1, candidates - 2)
+    c_m = np.take_along_axis(costs, (kk - 1)[None], 0)[0]
+    c_0 = np.take_along_axis(costs, kk[None], 0)[0]
+    c_p = np.take_along_axis(costs, (kk + 1)[None], 0)[0]
+    den = c_m - 2 * c_0 + c_p
+    off = np.where(den > 1e-30, 0.5 * (c_m - c_p) / np.where(den > 1e-30, den, 1), 0.0)
+    off = np.clip(off, -0.5, 0.5)
+    step = (hi - lo) / (candidates - 1)
+    z_par = lo + (kk + off) * step
+    interior = (k >= 1) & (k <= candidates - 2)
+    best_z = np.where(interior & (best < base_cost), z_par, best_z)
+    accepted = (base_cost - best) > accept * problem.s2
+    z = np.where(accepted, best_z, z_init)
+    # isolated acceptances are more likely false matches than real edges
+    acc_frac = ndimage.uniform_filter(accepted.astype(np.float64), 3)
+    accepted &= acc_frac > 0.3
+    z = np.where(accepted, z, z_init)
+    return z, accepted

@@ -1,0 +1,241 @@
+"""Explicit solver: derivatives vs finite differences and casadi, relief recovery,
+the IPOPT agreement test, ablation switches and the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from hndr_classic.bundle import load_bundle
+from hndr_classic.explicit.api import grey, refine_classic
+from hndr_classic.explicit.casadi_ref import (
+    exact_objective,
+    pixel_residual_function,
+    solve_reference,
+)
+from hndr_classic.explicit.model import (
+    FrameGeometry,
+    LevelProblem,
+    bilinear_exact_grad,
+    exact_patch_energy,
+    remap_grad,
+    robust_rho,
+)
+from hndr_classic.explicit.solver import (
+    LevelState,
+    LevelWeights,
+    edge_weights,
+    laplacian,
+    pcg_jacobi,
+    smooth_energy,
+    solve_level,
+)
+from hndr_classic.explicit.toy import make_toy_bundle
+from hndr_classic.geometry.projection import pixel_grid, reproject, reproject_jacobian_depth
+from hndr_classic.lidar import z_avg
+from hndr_classic.metrics import depth_metrics
+from hndr_classic.result import RefineRequest
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    path = tmp_path_factory.mktemp("explicit") / "toy.npz"
+    make_toy_bundle(path, shape=(96, 72), frames=12, seed=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def bundle(toy):
+    return load_bundle(toy)
+
+
+# ----------------------------------------------------------------- derivatives
+def test_warp_matches_projection_chain_and_its_jacobian(bundle):
+    rng = np.random.default_rng(1)
+    H, W = bundle.image_shape
+    z = (0.3 + 0.2 * rng.random((H, W))).astype(np.float32)
+    for i in (1, 5):
+        T = bundle.T_qry_from_ref(i)
+        fg = FrameGeometry.from_pose(i, bundle.K[0], T, bundle.K[i])
+        uq, vq, du, dv, front = fg.warp(z)
+        pix = pixel_grid((H, W))
+        pq, _ = reproject(pix, z.astype(np.float64), bundle.K[0], T, bundle.K[i])
+        assert front.all()
+        np.testing.assert_allclose(uq, pq[..., 0], atol=2e-4)
+        np.testing.assert_allclose(vq, pq[..., 1], atol=2e-4)
+        J = reproject_jacobian_depth(pix, z.astype(np.float64), bundle.K[0], T, bundle.K[i])
+        np.testing.assert_allclose(du, J[..., 0], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(dv, J[..., 1], rtol=1e-4, atol=1e-4)
+        # finite differences of the warp itself
+        h = 1e-4
+        up, vp, *_ = fg.warp((z.astype(np.float64) + h))
+        um, vm, *_ = fg.warp((z.astype(np.float64) - h))
+        np.testing.assert_allclose((up - um) / (2 * h), du, rtol=1e-3, atol=1e-3)
+
+
+def test_bilinear_gradient_is_the_interpolant_derivative():
+    rng = np.random.default_rng(2)
+    img = rng.random((20, 30))
+    u = rng.uniform(0.2, 28.8, 200)
+    v = rng.uniform(0.2, 18.8, 200)
+    val, gu, gv = bilinear_exact_grad(img, u, v)
+    h = 1e-6
+    fu = (bilinear_exact_grad(img, u + h, v)[0] - bilinear_exact_grad(img, u - h, v)[0]) / (2 * h)
+    fv = (bilinear_exact_grad(img, u, v + h)[0] - bilinear_exact_grad(img, u, v - h)[0]) / (2 * h)
+    np.testing.assert_allclose(gu, fu, atol=1e-6)
+    np.testing.assert_allclose(gv, fv, atol=1e-6)
+    # the fast remap path agrees up to its 1/32 px coordinate quantisation
+    img32 = img.astype(np.float32)
+    rv, ru, rvv = remap_grad(img32, u.astype(np.float32).reshape(10, 20),
+                             v.astype(np.float32).reshape(10, 20))
+    assert np.abs(rv.ravel() - val).max() < 1.0 / 32
+    assert np.abs(ru.ravel() - gu).max() < 1.0 / 16
+    assert np.abs(rvv.ravel() - gv).max() < 1.0 / 16
+
+
+def _level(bundle, qs, crop=None, patch_size=5):
+    K_ref = bundle.K[0].copy()
+    I0 = grey(bundle.image(0))
+    za = z_avg(bundle).astype(np.float64)
+    if crop is not None:
+        v0, u0, h, w = crop
+        K_ref[0, 2] -= u0
+        K_ref[1, 2] -= v0
+        I0 = I0[v0:v0 + h, u0:u0 + w]
+        za = za[v0:v0 + h, u0:u0 + w]
+    cams = [(K_ref, bundle.T_qry_from_ref(i), bundle.K[i]) for i in qs]
+    fgs = [FrameGeometry.from_pose(i, *cam) for i, cam in zip(qs, cams)]
+    imgs = {i: grey(bundle.image(i)) for i in qs}
+    r = patch_size // 2
+    mask = np.zeros(I0.shape, bool)
+    mask[r:-r, r:-r] = True
+    p = LevelProblem(I0, za, fgs, imgs.__getitem__, patch_size=patch_size, area=1.0,
+                     photo_mask=mask)
+    return p, cams, za
+
+
+def test_data_term_matches_casadi_and_finite_differences(bundle):
+    p, cams, za = _level(bundle, [2, 7], crop=(30, 20, 24, 24))
+    z = za.astype(np.float32)
+    for fg, cam in zip(p.frames, cams):
+        e, j, mf, _ = p.frame_residuals(fg, z)
+        f = pixel_residual_function(p.get_image(fg.index), *cam)
+        for v, u in [(5, 5), (12, 17), (20, 9)]:
+            out = f(np.array([u, v], float), float(z[v, u]), float(p.I_ref[v, u]))
+            assert abs(float(out[0]) - e[v, u]) < 1e-5
+            assert float(out[1]) == pytest.approx(float(j[v, u]), rel=1e-3, abs=1e-4)
+            uq, vq, du, dv, _ = fg.warp(z)
+            np.testing.assert_allclose(np.asarray(out[3]).ravel(), [du[v, u], dv[v, u]],
+                                       rtol=1e-4)
+    # patch energy: filtered products equal the exact K*K sum at locally constant
+    # depth, and 2 sum_q w B is the gradient of the robust energy
+    p.calibrate_scale(z)
+    zc = np.full_like(z, float(np.median(z)))
+    d = p.data_terms(zc)
+    P = exact_patch_energy(p, zc)
+    m = p.photo_mask
+    Fe = robust_rho(P, p.s2, p.robust).mean(0)
+    np.testing.assert_allclose(d.F[m], Fe[m], rtol=1e-3, atol=1e-8)
+    h = 1e-3
+    fd = (robust_rho(exact_patch_energy(p, zc + h), p.s2, p.robust).mean(0)
+          - robust_rho(exact_patch_energy(p, zc - h), p.s2, p.robust).mean(0)) / (2 * h)
+    g = 2 * d.g[m]
+    assert np.corrcoef(fd[m], g)[0, 1] > 0.99
+    assert (fd[m] * g).sum() / (g * g).sum() == pytest.approx(1.0, abs=0.05)
+
+
+def test_laplacian_and_pcg():
+    rng = np.random.default_rng(3)
+    wx, wy = rng.random((6, 7)), rng.random((5, 8))
+    L = laplacian(wx, wy)
+    x = rng.random((6, 8))
+    assert x.ravel() @ (L @ x.ravel()) == pytest.approx(smooth_energy(x, wx, wy))
+    d = rng.random(48) + 0.1
+    b = rng.random(48)
+    A = L.toarray() + np.diag(d)
+    xs, _ = pcg_jacobi((L + sp.diags(d)).tocsr(), b, np.zeros(48), 1e-12, 500)
+    np.testing.assert_allclose(A @ xs, b, atol=1e-9)
+
+
+# ----------------------------------------------------------- casadi / IPOPT
+def test_fast_solver_reaches_the_ipopt_optimum(bundle):
+    """Same objective (exact K x K patches) minimised by IPOPT and by the fast
+    Gauss-Newton solver on a 16 x 16 crop, K = 5, 4 frames."""
+    p, cams, za = _level(bundle, [1, 3, 6, 9], crop=(34, 24, 16, 16))
+    h, w = p.shape
+    wx, wy = edge_weights(p.I_ref, 0.05, 0.05)
+    wts = LevelWeights(alpha=0.01, beta=1e-3, lam=0.3, kappa=0.01, conf_min=0.01,
+                       update_c=True, max_step_px=0.5, lm_damping=1e-3, wx=wx, wy=wy,
+                       cg_tol=1e-10, cg_maxiter=2000)
+    st, _, log = solve_level(p, LevelState(np.zeros((h, w)), np.ones((h, w)), za.copy()),
+                             wts, 30, init_c=np.zeros((h, w), bool))
+    start = LevelState(np.zeros((h, w)), st.c0.copy(), za.copy(), st.c0.copy())
+    ref = solve_reference(p, start, wts, cams, max_iter=150)
+    E_fast = exact_objective(p, st, wts, cams)
+    E_start = exact_objective(p, start, wts, cams)
+    assert ref.objective < E_start
+    # objective within 1 % (in fact ~1e-4) and most of the decrease achieved
+    assert abs(E_fast - ref.objective) <= 0.01 * ref.objective
+    assert (E_fast - ref.objective) <= 0.2 * (E_start - ref.objective)
+    # depth: the two optima agree to a fraction of the refinement itself
+    diff = np.sqrt(np.mean((st.depth() - ref.z) ** 2))
+    moved = np.sqrt(np.mean((ref.z - za) ** 2))
+    assert diff < 0.3e-3 and diff < 0.35 * moved
+
+
+# ------------------------------------------------------------ end to end
+def test_recovers_relief_better_than_zavg(bundle):
+    res = refine_classic(bundle, RefineRequest(progress=False))
+    assert res.method == "classic" and res.depth.shape == bundle.image_shape
+    assert np.isfinite(res.depth).all()
+    assert 0 <= res.confidence.min() and res.confidence.max() <= 1
+    ours = depth_metrics(res.depth, bundle.gt_depth)["gt_mae_mm"]
+    base = depth_metrics(z_avg(bundle), bundle.gt_depth)["gt_mae_mm"]
+    assert ours < 0.8 * base, (ours, base)
+    H = bundle.image_shape[0]
+    textured = res.confidence[16: H * 2 // 3].mean()
+    flat = res.confidence[H * 5 // 6 + 3: -3].mean()
+    assert flat < 0.3 * textured
+    json.dumps(res.config)
+    assert res.extras["level_seconds"]
+
+
+def test_deterministic(bundle):
+    req = RefineRequest(progress=False, overrides={"iterations": [3]})
+    a = refine_classic(bundle, req).depth
+    b = refine_classic(bundle, req).depth
+    assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("ov", [
+    {"use_offsets": False},
+    {"lidar_init": "constant_1m", "alpha": 0.0},
+    {"patch_size": 5, "robust": "huber", "linear_solver": "amg"},
+])
+def test_ablation_switches_run(bundle, ov):
+    res = refine_classic(bundle, RefineRequest(progress=False,
+                                               overrides={**ov, "iterations": [3]}))
+    assert np.isfinite(res.depth).all()
+    for k, v in ov.items():
+        assert res.config[k] == v
+
+
+def test_cli_refine_and_bad_config(toy, tmp_path):
+    out = tmp_path / "o.npz"
+    r = subprocess.run([sys.executable, "-m", "compare.cli", "refine", str(toy), "--method",
+                        "classic", "--out", str(out), "--quiet", "--frames", "0:8"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    with np.load(out) as z:
+        assert z["depth"].shape == (96, 72) and str(z["method"]) == "classic"
+        assert json.loads(str(z["config"]))["frames_used"] == 7
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"alpah": 0.1}')
+    r = subprocess.run([sys.executable, "-m", "compare.cli", "refine", str(toy), "--method",
+                        "classic", "--out", str(out), "--config", str(bad), "--quiet"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "alpah: unknown config field" in r.stderr
+    assert "Traceback" not in r.stderr

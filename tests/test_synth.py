@@ -122,6 +122,21 @@ def test_ray_cast_is_consistent_across_views(bundles, scene, min_visible):
         assert np.percentile(colour_err, 99) < 0.2 and colour_err.max() < 1.0
 
 
+def test_scales_see_the_same_geometry(bundles):
+    """Scale-4 pixel centres are scale-2 positions (u + 0.5) * 2 - 0.5: ray casting
+    the scale-2 camera there gives the scale-4 gt depth (intrinsics are scaled with
+    area alignment, and the world does not depend on the scale)."""
+    cfg, b = bundles["tabletop"]
+    plan2 = plan_bundle(SynthConfig("tabletop", num_frames=2, seed=SEED, scale=2))
+    np.testing.assert_array_equal(plan2.T_true[0], plan_bundle(cfg).T_true[0])
+    rng = np.random.default_rng(1)
+    px4 = rng.integers([0, 0], [360, 480], size=(2000, 2))
+    view = render_pixels(get_scene("tabletop", 2), plan2.K, plan2.T_cam_from_scene(0),
+                         (px4 + 0.5) * 2.0 - 0.5)
+    d4 = b.gt_depth[px4[:, 1], px4[:, 0]]
+    assert np.percentile(np.abs(view.depth - d4), 99) < 1e-5
+
+
 def test_relief_depth_matches_analytic_plane(bundles):
     """Where the relief is flat, the file's gt depth is the analytic ray-plane
     intersection computed from the file's own intrinsics and true pose."""

@@ -28,7 +28,6 @@ import numpy as np
 
 from hndr_classic.bundle.writer import Frame, write_bundle
 from hndr_classic.geometry.camera import (
-    FULL_IMAGE_SHAPE,
     IPHONE12PRO_K_LANDSCAPE,
     arkit_from_opencv,
     portrait_intrinsics,
@@ -235,4 +234,4 @@ def render_bundle(config: SynthConfig, path=None, *,
 
 
 __all__ = ["BundlePlan", "plan_bundle", "render_bundle", "render_true_view", "frame_info",
-           "make_frame", "default_path", "FULL_IMAGE_SHAPE"]
+           "make_frame", "default_path"]

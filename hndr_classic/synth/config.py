@@ -7,6 +7,7 @@ always renders the same bytes.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass
 
 from hndr_classic.errors import ConfigError
@@ -77,13 +78,18 @@ class SynthConfig:
             raise ConfigError(
                 f"scene: unknown scene {self.scene!r} (choose from {', '.join(list_scenes())})"
             )
-        if isinstance(self.scale, bool) or self.scale not in ALLOWED_SCALES:
+        if isinstance(self.scale, bool) or not isinstance(self.scale, numbers.Integral) \
+                or self.scale not in ALLOWED_SCALES:
             raise ConfigError(f"scale: must be 1, 2 or 4, got {self.scale!r}")
-        if isinstance(self.num_frames, bool) or not isinstance(self.num_frames, int) \
+        if isinstance(self.num_frames, bool) or not isinstance(self.num_frames, numbers.Integral) \
                 or self.num_frames < 1:
             raise ConfigError(f"num_frames: must be a positive integer, got {self.num_frames!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) \
+                or self.seed < 0:
             raise ConfigError(f"seed: must be a non-negative integer, got {self.seed!r}")
+        # Normalise numpy integers so the config prints and hashes like plain ints.
+        for name in ("scale", "num_frames", "seed"):
+            object.__setattr__(self, name, int(getattr(self, name)))
         for name in (
             "pose_noise_mm", "pose_noise_deg", "shake_baseline_mm", "tremor_deg",
             "image_noise_dn", "lidar_blur_px", "lidar_noise_mm", "lidar_bias_mm",

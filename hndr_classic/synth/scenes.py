@@ -297,7 +297,7 @@ def list_scenes() -> list[str]:
     return list(_BUILDERS)
 
 
-@lru_cache(maxsize=3)
+@lru_cache(maxsize=4)
 def get_scene(name: str, scale: int) -> Scene:
     """Build (or reuse) a scene with textures prefiltered for image scale ``scale``.
 

@@ -126,12 +126,34 @@ def bundle_keys(paths) -> list[str]:
 
 
 def _peak_rss_mb() -> float:
-    """Peak resident set size of this process in MiB (Linux reports KiB)."""
+    """Peak resident set size of this process's address space, MiB.
+
+    Linux: ``VmHWM`` of ``/proc/self/status``. Not ``ru_maxrss``: that survives
+    ``exec`` (the kernel keeps the maximum in the signal struct), so a spawn child
+    would report the *parent's* peak at fork time.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     import resource
-    import sys
 
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the peak-RSS mark to the current RSS (Linux >= 4.0); ``False`` if not
+    possible, in which case the peak includes everything since the process started."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = False) -> dict:
@@ -171,6 +193,9 @@ def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = 
         device=job.device, progress=show_progress,
     )
     notes = []
+    # The peak while the method runs (the loaded bundle and the interpreter included,
+    # which every method needs): reset the mark after loading, read it before scoring.
+    peak_reset = _reset_peak_rss()
     rss_before = _peak_rss_mb()
     t0 = time.perf_counter()
     try:
@@ -203,6 +228,7 @@ def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = 
         "wall_s": float(wall),
         "peak_rss_mb": float(peak),
         "rss_before_run_mb": float(rss_before),
+        "peak_rss_since": "method start" if peak_reset else "process start",
         "config": json.loads(json.dumps(result.config, default=str)),
         "notes": notes,
     }

@@ -118,7 +118,9 @@ def region_stats(maps: dict[str, np.ndarray], regions: dict[str, np.ndarray]) ->
         share of the valid pixels.
     """
     out = {}
-    valid_all = next(iter(regions.values())) | ~next(iter(regions.values()))
+    first = next(iter(regions.values()))
+    # Regions come in complementary pairs; the first pair's union is the valid set.
+    valid_all = first | list(regions.values())[1] if len(regions) > 1 else first
     for name, m in maps.items():
         out[name] = {}
         for rname, mask in regions.items():
@@ -197,7 +199,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _panel_grid(n: int, shape, max_cols: int = 4, panel_in: float = 2.6):
+def _panel_grid(n: int, shape, max_cols: int = 5, panel_in: float = 2.6):
     plt = _plt()
     cols = min(n, max_cols)
     rows = int(math.ceil(n / cols))
@@ -244,13 +246,14 @@ def fig_normals(path, normals: dict, shape) -> Path:
     return _save(fig, path)
 
 
-def fig_maps(path, maps: dict, shape, cmap, vrange, cbar_label, title_fmt="{}") -> Path:
+def fig_maps(path, maps: dict, shape, cmap, vrange, cbar_label, title_fmt="{}",
+             extend="neither") -> Path:
     fig, axes = _panel_grid(len(maps), shape)
     im = None
     for ax, (name, m) in zip(axes, maps.items()):
         im = ax.imshow(m, cmap=cmap, vmin=vrange[0], vmax=vrange[1])
         _image_axes(ax, title_fmt.format(name))
-    cb = fig.colorbar(im, ax=list(axes), shrink=0.8)
+    cb = fig.colorbar(im, ax=list(axes), shrink=0.8, extend=extend)
     cb.set_label(cbar_label)
     return _save(fig, path)
 
@@ -274,12 +277,13 @@ def fig_histograms(path, errors: dict, xlabel: str, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
     finite = np.concatenate([e[np.isfinite(e)] for e in errors.values()]) if errors else []
     if len(finite):
-        lim = float(np.percentile(np.abs(finite), 99)) or 1.0
+        # A robust range: edge outliers would squeeze the bulk into one bin.
+        lim = float(1.5 * np.percentile(np.abs(finite), 95)) or 1.0
         bins = np.linspace(-lim, lim, 81)
         for i, (m, e) in enumerate(errors.items()):
             e = e[np.isfinite(e)]
             w = np.full(e.shape, 100.0 / max(1, e.size))
-            ax.hist(np.clip(e, -lim, lim), bins=bins, weights=w, histtype="step", lw=1.6,
+            ax.hist(np.clip(e, -lim + 1e-9, lim - 1e-9), bins=bins, weights=w, histtype="step", lw=1.6,
                     color=_colour(m, i), label=f"{_label(m)} (MAE {np.mean(np.abs(e)):.2f} mm)")
         ax.axvline(0, color="k", lw=0.6)
         ax.legend(fontsize=8)
@@ -457,6 +461,15 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     add("confidence", fig_maps, conf_maps, image.shape, CONF_CMAP, (0.0, 1.0),
         "confidence [0–1]", caption="Confidence maps of the solvers (Z_avg: reprojection "
                                     "coverage, shown only when no solver ran).")
+    # Every statistic uses the pixels of the ground-truth metrics (tables agree with the
+    # figures); without ground truth, everything but the same image border.
+    from hndr_classic.metrics import GT_BORDER_PX, evaluation_mask
+
+    if gt is not None:
+        valid = evaluation_mask(gt)
+    else:
+        valid = np.zeros(image.shape[:2], bool)
+        valid[GT_BORDER_PX:-GT_BORDER_PX, GT_BORDER_PX:-GT_BORDER_PX] = True
     # Differences in mm.
     pair = solver_pair(list(depths))
     diffs = {}
@@ -466,19 +479,27 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
         for m, d in depths.items():
             diffs[f"|{m} - gt|"] = np.abs(d - gt) * 1000
     if diffs:
-        allv = np.concatenate([v[np.isfinite(v)].ravel() for v in diffs.values()])
-        vmax = float(np.percentile(allv, 99)) if allv.size else 1.0
+        allv = np.concatenate([v[valid & np.isfinite(v)].ravel() for v in diffs.values()])
+        # Edge errors are 10-100x the interior ones: a 95th-percentile scale keeps the
+        # interior visible (brighter values saturate, marked by the colour bar's arrow).
+        vmax = float(np.percentile(allv, 95)) if allv.size else 1.0
         parts.append("<h3>Absolute differences</h3>")
         add("differences", fig_maps, diffs, image.shape, ERROR_CMAP, (0.0, max(vmax, 1e-3)),
-            "|Δz| [mm] (shared scale)",
-            caption="Absolute depth differences between the two solvers and against the truth.")
+            "|Δz| [mm] (shared scale)", "{}", "max",
+            caption="Absolute depth differences between the two solvers and against the "
+                    f"truth, one scale 0–{vmax:.1f} mm (95th percentile; above saturates).")
     # Histograms.
     if gt is not None:
-        errs = {m: ((d - gt) * 1000)[np.isfinite(gt)] for m, d in depths.items()}
+        errs = {m: ((d - gt) * 1000)[valid] for m, d in depths.items()}
+        parts.append("<h3>Error histograms</h3>")
         add("histograms", fig_histograms, errs, "signed depth error z - z_gt [mm]",
-            "error against ground truth", caption="Histograms of the signed depth error.")
+            "error against ground truth",
+            caption="Histograms of the signed depth error over the pixels of the "
+                    "ground-truth metrics; values beyond the axis are counted in the end bins.")
     elif "zavg" in depths and len(depths) > 1:
-        errs = {m: ((d - depths["zavg"]) * 1000).ravel() for m, d in depths.items() if m != "zavg"}
+        errs = {m: ((d - depths["zavg"]) * 1000)[valid] for m, d in depths.items()
+                if m != "zavg"}
+        parts.append("<h3>Change to Z_avg</h3>")
         add("histograms", fig_histograms, errs, "z - z_avg [mm]",
             "refinement relative to Z_avg (no ground truth)",
             caption="Histograms of each solver's change to the LiDAR baseline.")
@@ -487,16 +508,16 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     edge_src = "ground truth" if gt is not None else "Z_avg" if "zavg" in depths else pair[0] if pair else next(iter(depths))
     edge_depth = gt if gt is not None else depths.get("zavg", next(iter(depths.values())))
     near = depth_edge_mask(edge_depth)
+    parts.append("<h3>Where the methods disagree</h3>")
     add("regions", fig_regions, image, textured, near, edge_src,
         caption=f"Region definitions: textured = reference-image gradient ≥ "
                 f"{TEXTURE_THRESHOLD:g} grey levels/px; near edges = within "
                 f"{edge_radius_px(image.shape)} px of a depth jump > {100 * EDGE_REL_JUMP:g}% "
                 f"in the {edge_src}.")
-    regions = {"textured": textured, "textureless": ~textured, "near edges": near,
-               "away from edges": ~near}
+    regions = {"textured": textured & valid, "textureless": ~textured & valid,
+               "near edges": near & valid, "away from edges": ~near & valid}
     if diffs:
         stats = region_stats(diffs, regions)
-        parts.append("<h3>Where the methods disagree</h3>")
         if pair:
             parts.append("<ul class='findings'>" + "".join(
                 f"<li>{html.escape(s)}</li>" for s in disagreement_sentences(

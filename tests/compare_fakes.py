@@ -35,3 +35,11 @@ def crashing_solver(bundle, request):
     import os
 
     os._exit(3)  # dies without a Python exception, like a segfault
+
+
+def hungry_solver(bundle, request):
+    """Touches ~300 MB, so its peak RSS must show it (and not the parent's)."""
+    block = np.ones((300, 1024, 128))  # 300 MiB of float64
+    base = refine_zavg(bundle, request)
+    return DepthResult(base.depth, base.confidence, "hungry", 0.0,
+                       config={"touched_mb": block.nbytes / 2**20})

@@ -167,3 +167,18 @@ def test_cli_compare_and_errors(bundle, tmp_path, capsys):
     assert "unknown 'nope'" in capsys.readouterr().err
     assert cli_main(["compare", str(bundle), "--ablate", "bogus", "--out", str(tmp_path)]) == 2
     assert cli_main(["compare", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2
+
+
+def test_peak_rss_is_the_childs_own(bundle, tmp_path):
+    """A spawn child reports its own peak, not the parent's (ru_maxrss would)."""
+    from compare.harness import Job, run_isolated
+
+    ballast = np.ones((400, 1024, 128))  # 400 MiB held by this (parent) process
+    lean = run_isolated(Job(str(bundle), "tiny", "zavg", "hndr_classic.lidar:refine_zavg"),
+                        str(tmp_path / "a.npz"))
+    hungry = run_isolated(Job(str(bundle), "tiny", "hungry", "compare_fakes:hungry_solver"),
+                          str(tmp_path / "b.npz"))
+    assert ballast.sum() > 0
+    assert lean["status"] == hungry["status"] == "ok"
+    assert lean["peak_rss_mb"] < 350
+    assert hungry["peak_rss_mb"] - hungry["rss_before_run_mb"] > 280

@@ -158,7 +158,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     t_zavg = time.perf_counter() - t0
 
     n_q = len(qry)
-    total = n_q + sum((it + 1) * n_q for it in iters)
+    total = n_q + sum((it + 1) * n_q for it in iters)  # upper bound with search
     if cfg.search and cfg.use_offsets:
         total += (cfg.search_candidates + 1) * min(cfg.search_frames, n_q)
     from tqdm.auto import tqdm
@@ -187,7 +187,14 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     logs: list[LevelLog] = []
     state = None
     accepted_frac = 0.0
+    use_search = cfg.search and cfg.use_offsets
+    start_level = n_levels - 1
+    if use_search:
+        fits = [lv for lv, s in enumerate(shapes) if s[1] <= cfg.search_max_width]
+        start_level = fits[0] if fits else n_levels - 1
     for step, lv in enumerate(reversed(range(n_levels))):
+        if lv > start_level:
+            continue
         s = shapes[lv]
         if cfg.lidar_init == "constant_1m":
             z_lidar = np.ones(s)
@@ -222,7 +229,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
             else:
                 base = np.full(s, float(np.median(z_lidar)))
             z0 = base.copy()
-            if cfg.search and cfg.use_offsets:
+            if use_search:
                 bar.set_postfix_str(f"level {lv} depth search")
                 problem.calibrate_scale(z0)
                 sframes = [geoms[lv][k] for k in search_idx]

@@ -87,6 +87,10 @@ class ClassicConfig:
         smoothed aggregation as CG preconditioner) or ``"direct"`` (SuperLU).
     search : bool
         Run the discrete depth search before the continuous refinement.
+    search_max_width : int
+        The search runs on the finest pyramid level at most this wide (parallax
+        of a depth step shrinks with resolution, so coarse levels cannot see it);
+        the continuous refinement then starts at that level.
     search_candidates : int
         Number of depth hypotheses per pixel.
     search_window_px : float
@@ -134,6 +138,7 @@ class ClassicConfig:
     cg_maxiter: int = 200
     linear_solver: str = "cg"
     search: bool = True
+    search_max_width: int = 180
     search_candidates: int = 16
     search_window_px: float = 40.0
     search_margin_m: float = 0.003
@@ -157,7 +162,7 @@ _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept"}
-_MIN_INT = {"min_level_width": 8, "max_levels": 1, "cg_maxiter": 1,
+_MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 2, "search_frames": 1, "border_px": 0,
             "exact_sampling_max_pixels": 0}
 

@@ -528,6 +528,53 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     return "\n".join(parts), figs
 
 
+def _bundle_regions(results: dict, bundle: str, cache: dict):
+    """(gt, regions) of a bundle with ground truth, for region-wise GT errors."""
+    if bundle not in cache:
+        from hndr_classic.bundle import load_bundle
+        from hndr_classic.metrics import evaluation_mask
+
+        with load_bundle(results["bundles"][bundle]["path"], warn=False) as b:
+            gt, image = b.gt_depth, b.image(0)
+        if gt is None:
+            cache[bundle] = None
+        else:
+            valid = evaluation_mask(gt)
+            tex, near = texture_mask(image), depth_edge_mask(gt)
+            cache[bundle] = (gt, {"textured": tex & valid, "textureless": ~tex & valid,
+                                  "near edges": near & valid})
+    return cache[bundle]
+
+
+def ablation_region_table(out_dir: Path, results: dict, rows: list[dict]) -> str:
+    """HTML table of each variant's GT MAE (mm) in textured / textureless / near-edge
+    pixels: the no-LiDAR ablation should fail in textureless regions only."""
+    from hndr_classic.result import load_depth_file
+
+    cache: dict = {}
+    body = []
+    for r in rows:
+        rec = r["record"]
+        if rec.get("status") != OK:
+            continue
+        ctx = _bundle_regions(results, r["bundle"], cache)
+        if ctx is None:
+            continue
+        gt, regions = ctx
+        err = np.abs(load_depth_file(out_dir / rec["depth_path"]) - gt) * 1000
+        cells = []
+        for mask in regions.values():
+            sel = mask & np.isfinite(err)
+            cells.append(f"<td>{np.mean(err[sel]):.2f}</td>" if sel.any() else "<td>–</td>")
+        body.append(f"<tr><td>{html.escape(r['bundle'])}</td><td>{html.escape(r['method'])}"
+                    f"</td><td>{html.escape(r['variant'])}</td>{''.join(cells)}</tr>")
+    if not body:
+        return ""
+    head = ("<tr><th>scene</th><th>method</th><th>variant</th><th>GT MAE textured [mm]</th>"
+            "<th>GT MAE textureless [mm]</th><th>GT MAE near edges [mm]</th></tr>")
+    return "<h3>Ground-truth error by region</h3><table>" + head + "".join(body) + "</table>"
+
+
 def ablation_section(out_dir: Path, results: dict, name: str) -> tuple[str, list[str]]:
     from compare.ablations import ABLATIONS
     from compare.tables import ablation_rows, ablation_table
@@ -543,6 +590,7 @@ def ablation_section(out_dir: Path, results: dict, name: str) -> tuple[str, list
     if fig_ablation(out_dir / rel, name, rows, has_gt) is not None:
         figs.append(rel)
         parts.append(_figure(rel, f"{a.title}: each solver's quality per variant."))
+    parts.append(ablation_region_table(out_dir, results, rows))
     unsupported = sorted({(r["method"], r["record"].get("error", "")) for r in rows
                           if r["record"].get("status") == "unsupported"})
     if unsupported:

@@ -22,10 +22,10 @@ MISSING = "–"
 def _fmt(x: float | None, digits: int = 3) -> str:
     if x is None or not math.isfinite(x):
         return MISSING
-    if abs(x) >= 100:
+    if abs(x) >= 10 ** digits:
         return f"{x:.0f}"
     if abs(x) >= 10:
-        return f"{x:.1f}"
+        return f"{x:.{max(0, digits - 1 - int(math.log10(abs(x))))}f}"
     return f"{x:.{digits - 1}f}" if abs(x) >= 1 else f"{x:.{digits}f}"
 
 
@@ -116,19 +116,29 @@ def ablation_rows(results: dict, name: str) -> list[dict]:
 def ablation_table(results: dict, name: str) -> list[str]:
     lines = ["| scene | method | variant | query frames | PE MAE | PE MSE | GT MAE mm | "
              "runtime s |", "|---|---|---|---|---|---|---|---|"]
-    for row in ablation_rows(results, name):
+    rows = ablation_rows(results, name)
+    for i, row in enumerate(rows):
         rec = row["record"]
         head = f"| {row['bundle']} | {row['method']} | {row['variant']} |"
         if rec.get("status") != OK:
             why = "not supported" if rec.get("status") == "unsupported" else "failed"
-            detail = rec.get("error", "")
-            lines.append(f"{head} {why}: {detail.replace('|', '/')} | | | | |")
+            detail = rec.get("error", "").replace("|", "/")
+            same = [r for r in rows if r["bundle"] == row["bundle"]
+                    and r["method"] == row["method"]]
+            if all(r["record"].get("error") == rec.get("error") for r in same):
+                # One line for a method that every variant rejects for the same reason.
+                if same[0] is row:
+                    lines.append(f"| {row['bundle']} | {row['method']} | (all) | "
+                                 f"{why}: {detail} | | | | |")
+                continue
+            lines.append(f"{head} {why}: {detail} | | | | |")
             continue
         frames = rec["request"]["frames"]
         nq = results["bundles"][row["bundle"]]["num_frames"] - 1 if frames is None \
             else len([f for f in frames if f != 0])
-        lines.append(f"{head} {nq} | {_fmt(rec['pe_mae'])} | {_fmt(rec['pe_mse'])} | "
-                     f"{_fmt(rec.get('gt_mae_mm'))} | {_fmt(rec['runtime_s'])} |")
+        # Four significant digits: ablation variants often differ in the third.
+        lines.append(f"{head} {nq} | {_fmt(rec['pe_mae'], 4)} | {_fmt(rec['pe_mse'], 4)} | "
+                     f"{_fmt(rec.get('gt_mae_mm'), 4)} | {_fmt(rec['runtime_s'])} |")
     return lines
 
 

@@ -36,7 +36,7 @@ def ablated(tmp_path_factory):
         # In-process keeps this test fast; isolation is covered in test_compare_harness.
         res = run_compare([bundle], root / "out", CompareOptions(
             methods=["zavg", "fake"], isolate=False, progress=False),
-            ablations=["patch", "no-lidar"])
+            ablations=["patch", "no-lidar", "frames"])
     finally:
         mp.undo()
     return root / "out", res
@@ -97,10 +97,17 @@ def test_ablations_report_unsupported_instead_of_crashing(ablated):
     assert set(patch) == {"K=1", "K=5", "K=11", "K=21"}
     assert all(r["status"] == "ok" for r in patch.values())
     assert patch["K=1"]["gt_mae_mm"] > patch["K=11"]["gt_mae_mm"]  # the fake's K=1 is worse
+    frames = {(r["method"], r["variant"]): r["record"] for r in ablation_rows(res, "frames")}
+    assert frames[("zavg", "every 8th")]["request"]["frames"] == [0, 8]
+    assert frames[("fake", "all")]["request"]["frames"] is None
+    # PE is scored on all frames whatever a variant used, so variants are comparable.
+    assert {r["pe_frames"] for r in frames.values()} == {8}
     table = (out / "table.md").read_text()
     assert "## Ablation: Patch size K" in table and "not supported" in table
+    assert "| tiny | zavg | (all) | not supported: zavg has no configuration" in table
     html = (out / "report.html").read_text()
-    for name in ("patch", "no-lidar"):
+    assert "Ground-truth error by region" in html
+    for name in ("patch", "no-lidar", "frames"):
         assert f'src="figures/ablation_{name}.png"' in html
         assert (out / "figures" / f"ablation_{name}.png").exists()
 

@@ -182,3 +182,27 @@ def test_peak_rss_is_the_childs_own(bundle, tmp_path):
     assert lean["status"] == hungry["status"] == "ok"
     assert lean["peak_rss_mb"] < 350
     assert hungry["peak_rss_mb"] - hungry["rss_before_run_mb"] > 280
+
+
+@pytest.mark.slow
+def test_demo_command_with_only_zavg(tmp_path, monkeypatch, capsys):
+    """``hndr demo`` renders the default bundle, compares, prints the report path; the
+    solvers are made unavailable here so the test stays fast (the full demo is timed
+    by hand, see docs/comparison.md)."""
+    methods = dict(registry.METHODS)
+    for m in ("classic", "neural"):
+        methods[m] = MethodSpec(m, methods[m].target, "made unavailable by the test",
+                                requires=("hndr_no_such_module_for_tests",))
+    monkeypatch.setattr(registry, "METHODS", methods)
+    assert cli_main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    report = Path(out[-1])
+    assert report == (tmp_path / "report.html").resolve() and report.exists()
+    assert any(line.startswith("not run: classic") for line in out)
+    data = json.loads((tmp_path / "results.json").read_text())
+    (bundle,) = data["bundles"]
+    assert data["bundles"][bundle]["has_gt"]
+    assert main_record(data, bundle, "zavg")["status"] == "ok"
+    html = report.read_text()
+    for ref in _referenced_images(html):
+        assert (tmp_path / ref).exists(), ref

@@ -84,8 +84,8 @@ class DepthModel(nn.Module):
 @dataclass
 class StepResult:
     loss: torch.Tensor
-    photometric: float
-    lidar: float
+    photometric: torch.Tensor   # detached scalars: no host sync per step on a GPU
+    lidar: torch.Tensor
     n_valid: int
 
 
@@ -181,7 +181,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     photo = (photo_each * vf).sum() / n_valid
     lidar = ((points_fq[:, 2] - z_q).square() * vf).sum() / n_valid
     loss = photo + t.alpha * lidar
-    return StepResult(loss, float(photo.detach()), float(lidar.detach()), n_valid)
+    return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
 
 
 def cpu_threads(requested: int) -> int:
@@ -327,7 +327,8 @@ class Trainer:
         order = (torch.randperm(nq, generator=gen) if cfg.train.shuffle
                  else torch.arange(nq)) + 1
         lr = self.optimizer.param_groups[0]["lr"]
-        sums = {"photometric": 0.0, "lidar": 0.0, "steps": 0}
+        zero = torch.zeros((), dtype=self.data.K.dtype, device=self.device)
+        sums = {"photometric": zero.clone(), "lidar": zero.clone(), "steps": 0}
         self.model.train()
         for row in order.tolist():
             res = training_step(self.model, self.data, row, cfg, gen, self.weights,
@@ -346,6 +347,8 @@ class Trainer:
                     median_filter(self.model.confidence, cfg.confidence.median_size))
         self.scheduler.step()
         n = max(sums["steps"], 1)
+        sums["photometric"] = float(sums["photometric"])
+        sums["lidar"] = float(sums["lidar"])
         self.epoch += 1
         row = {
             "epoch": self.epoch,

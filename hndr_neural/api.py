@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from hndr_classic.bundle.reader import Bundle, require_parallax
 from hndr_classic.errors import HndrError
 from hndr_classic.lidar import select_frames, z_avg
@@ -72,7 +74,10 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     cfg = load_config(request.preset, request.config_path, request.overrides)
     trainer, frames = prepare_trainer(bundle, request, cfg)
     history = trainer.train()
-    z0 = z_avg(bundle, sorted(set(frames) | {0}))
+    if cfg.train.lidar_init == "constant_1m":   # no-LiDAR ablation: Z = 1 m
+        z0 = np.ones(bundle.image_shape, np.float32)
+    else:
+        z0 = z_avg(bundle, sorted(set(frames) | {0}))
     depth, conf, offset = trainer.reconstruct(z0)
     runtime = time.perf_counter() - t0
     last = history[-1] if history else {}

@@ -40,6 +40,9 @@ class ModelConfig:
         Width of every hidden layer (256).
     hidden_layers : int
         Hidden layers after the first one (4): first layer + 4 hidden + linear out.
+    use_offsets : bool
+        ``True`` (paper): ``z' = z + relu(C) dz``. ``False``: the paper's "direct
+        depth" ablation, ``z' = dz`` (``C`` unused).
     """
 
     num_freqs: int = 6
@@ -48,6 +51,7 @@ class ModelConfig:
     rgb_source: str = "query"
     hidden_width: int = 256
     hidden_layers: int = 4
+    use_offsets: bool = True
 
 
 @dataclass
@@ -119,6 +123,10 @@ class TrainConfig:
     downscale : int
         Train on images reduced by this integer factor (area resize, intrinsics
         scaled); reconstruction is always at the bundle's resolution. 1 = as stored.
+    lidar_init : str
+        ``"lidar"`` (paper): phone depth in training, ``Z_avg`` in reconstruction.
+        ``"constant_1m"``: the paper's no-LiDAR ablation, ``Z = 1 m`` everywhere
+        (use with ``alpha = 0``).
     """
 
     epochs: int = 200
@@ -134,6 +142,7 @@ class TrainConfig:
     offset_direction: str = "ray"
     shuffle: bool = True
     downscale: int = 1
+    lidar_init: str = "lidar"
 
 
 @dataclass
@@ -207,6 +216,7 @@ class NeuralConfig:
         _choice(m.rgb_source, "model.rgb_source", ("query", "reference"))
         _int(m.hidden_width, "model.hidden_width", 1, 8192)
         _int(m.hidden_layers, "model.hidden_layers", 0, 64)
+        _bool(m.use_offsets, "model.use_offsets")
         if not m.include_input and m.num_freqs == 0 and not m.use_rgb:
             raise ConfigError("model: the MLP has no input (num_freqs = 0, no raw input, no RGB)")
         _choice(c.init, "confidence.init", ("texture", "constant"))
@@ -234,6 +244,7 @@ class NeuralConfig:
         _choice(t.offset_direction, "train.offset_direction", ("ray", "z"))
         _bool(t.shuffle, "train.shuffle")
         _int(t.downscale, "train.downscale", 1, 16)
+        _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
         _choice(r.device, "runtime.device", ("auto", "cpu", "cuda"))
         _int(r.recon_chunk, "runtime.recon_chunk", 1, 1 << 24)
         _int(r.checkpoint_every, "runtime.checkpoint_every", 1, 100000)

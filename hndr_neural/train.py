@@ -143,6 +143,8 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     with torch.no_grad():
         ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
         z_q, _ = bilinear_sample(data.depths[row], data.depth_shape, ud, vd)
+        if t.lidar_init == "constant_1m":   # the paper's no-LiDAR ablation
+            z_q = torch.ones_like(z_q)
         points_q = unproject(u, v, z_q, K_q)
         points_r = transform_points(data.T_ref_from_qry[row], points_q)
         z_r = points_r[:, 2]
@@ -158,9 +160,11 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         rgb = rgb / 255.0
         inputs = torch.stack([(u_r + jitter[0]) / (W - 1), (v_r + jitter[1]) / (H - 1), z_r],
                              dim=-1)
-    conf = model.confidence_at(u_r, v_r)
     dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None)
-    z_new = torch.clamp(z_r + conf * dz, min=t.min_depth)
+    if cfg.model.use_offsets:
+        z_new = torch.clamp(z_r + model.confidence_at(u_r, v_r) * dz, min=t.min_depth)
+    else:   # the paper's "direct depth" ablation
+        z_new = torch.clamp(dz, min=t.min_depth)
     if t.offset_direction == "ray":
         points_f = rays * z_new[:, None]
     else:
@@ -429,7 +433,7 @@ class Trainer:
         confidence : (H0, W0) float32 array
             ``relu(C) / max(relu(C))`` in [0, 1].
         offset : (H0, W0) float32 array
-            ``relu(C) dz``, metres.
+            ``depth - z_init`` (``relu(C) dz`` unless clamped), metres.
         """
         return reconstruct_depth(self.model, self.data, z_init, self.cfg, chunk)
 
@@ -463,8 +467,11 @@ def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
         inputs = torch.stack([uw / (W - 1), vw / (H - 1), z], dim=-1)
         c = model.confidence_at(uw, vw)
         dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None)
-        off = c * dz
-        zn = torch.clamp(z + off, min=cfg.train.min_depth)
+        if cfg.model.use_offsets:
+            zn = torch.clamp(z + c * dz, min=cfg.train.min_depth)
+        else:
+            zn = torch.clamp(dz, min=cfg.train.min_depth)
+        off = zn - z
         depth[r0:r1] = zn.reshape(r1 - r0, W0).float().cpu().numpy()
         conf[r0:r1] = (c / cmax if cmax > 0 else c).reshape(r1 - r0, W0).float().cpu().numpy()
         offset[r0:r1] = off.reshape(r1 - r0, W0).float().cpu().numpy()

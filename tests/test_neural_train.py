@@ -209,3 +209,21 @@ def test_cli_refine_neural(small_bundle, tmp_path):
     bad.write_text(json.dumps({"lr": -1}))
     assert main(["refine", str(small_bundle.path), "--method", "neural", "--config", str(bad),
                  "--out", str(tmp_path / "x.npz"), "--quiet"]) == 2
+
+
+def test_paper_ablation_variants_run(small_bundle):
+    """The harness's ablation overrides (compare/ablations.py) are understood."""
+    base = {**FAST, "epochs": 1, "num_samples": 256}
+    direct = refine_neural(small_bundle, RefineRequest(
+        preset="quick", overrides={**base, "use_offsets": False}, progress=False))
+    assert np.isfinite(direct.depth).all() and direct.depth.min() >= 0.05
+    nolidar = refine_neural(small_bundle, RefineRequest(
+        preset="quick", overrides={**base, "alpha": 0.0, "lidar_init": "constant_1m"},
+        progress=False))
+    np.testing.assert_allclose(nolidar.extras["z_avg"], 1.0)
+    assert np.abs(nolidar.depth - 1.0).max() < 0.5
+    k5 = refine_neural(small_bundle, RefineRequest(
+        preset="quick", overrides={**base, "patch_size": 5}, progress=False))
+    assert k5.config["train"]["patch_size"] == 5
+    with pytest.raises(ConfigError, match="lidar_init"):
+        load_config("quick", overrides={"lidar_init": "zero"})

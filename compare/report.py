@@ -363,6 +363,8 @@ figure{margin:8px 0} figure img{max-width:100%;border:1px solid #e3e6ea}
 figcaption{font-size:12px;color:#555}
 .note{font-size:13px;color:#555} .missing{color:#a33}
 ul.findings li{margin:3px 0}
+details{margin-top:12px;font-size:13px} summary{cursor:pointer;color:#2f4a66}
+pre{background:#f6f8fa;padding:8px;overflow:auto;max-height:320px;font-size:12px}
 """
 
 
@@ -524,8 +526,30 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
                     stats, pair, gt is not None)) + "</ul>")
         parts.append(_stats_table(stats))
         results.setdefault("_region_stats", {})[bundle] = stats
+    parts.append(_config_details(results, bundle, methods))
     parts.append("</section>")
     return "\n".join(parts), figs
+
+
+def _config_details(results: dict, bundle: str, methods: list[str]) -> str:
+    """A collapsed block with each run's request and the config the method used."""
+    import json
+
+    items = []
+    for m in methods:
+        rec = main_record(results, bundle, m)
+        if rec is None:
+            continue
+        body = {"status": rec.get("status"), "request": rec.get("request"),
+                "config": rec.get("config"), "notes": rec.get("notes") or None,
+                "error": rec.get("error")}
+        body = {k: v for k, v in body.items() if v is not None}
+        items.append(f"<h4>{html.escape(_label(m))}</h4><pre>"
+                     f"{html.escape(json.dumps(body, indent=1, default=str))}</pre>")
+    if not items:
+        return ""
+    return ("<details><summary>Configurations used (from results.json)</summary>"
+            + "".join(items) + "</details>")
 
 
 def _bundle_regions(results: dict, bundle: str, cache: dict):

@@ -234,7 +234,22 @@ def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = 
     }
 
 
+def _die_with_parent() -> None:
+    """Linux: have the kernel kill this child when the parent dies (a killed
+    ``hndr compare`` must not leave a solver running)."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _child_main(job: Job, out_npz: str, conn, show_progress: bool = False) -> None:
+    _die_with_parent()
     try:
         rec = execute_job(job, out_npz, show_progress=show_progress)
     except HndrError as exc:

@@ -43,3 +43,9 @@ def hungry_solver(bundle, request):
     base = refine_zavg(bundle, request)
     return DepthResult(base.depth, base.confidence, "hungry", 0.0,
                        config={"touched_mb": block.nbytes / 2**20})
+
+
+def sleepy_solver(bundle, request):
+    """Runs for a minute (for timeout and orphan tests)."""
+    time.sleep(60)
+    raise AssertionError("should have been stopped")

@@ -206,3 +206,11 @@ def test_demo_command_with_only_zavg(tmp_path, monkeypatch, capsys):
     html = report.read_text()
     for ref in _referenced_images(html):
         assert (tmp_path / ref).exists(), ref
+
+
+def test_timeout_stops_a_run(bundle, tmp_path):
+    from compare.harness import Job, run_isolated
+
+    rec = run_isolated(Job(str(bundle), "tiny", "sleepy", "compare_fakes:sleepy_solver"),
+                       str(tmp_path / "s.npz"), timeout_s=3)
+    assert rec["status"] == "failed" and "timed out after 3 s" in rec["error"]

@@ -23,7 +23,7 @@ from hndr_classic.explicit.solver import (
     LevelLog,
     LevelState,
     LevelWeights,
-    depth_search,
+    plane_sweep,
     edge_weights,
     solve_level,
 )
@@ -113,6 +113,30 @@ def _resize(x: np.ndarray, shape) -> np.ndarray:
                       interpolation=cv2.INTER_LINEAR).astype(np.float64)
 
 
+def _resize_depth(z: np.ndarray, shape) -> np.ndarray:
+    """Resize a depth map: area average down (keeps edges one pixel wide), bilinear up."""
+    interp = cv2.INTER_AREA if shape[1] < z.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(np.asarray(z, np.float32), (shape[1], shape[0]),
+                      interpolation=interp).astype(np.float64)
+
+
+def _level_problem(cfg: ClassicConfig, cache, geoms, lv: int, s, z_lidar,
+                   patch_size: int | None = None) -> LevelProblem:
+    """The :class:`LevelProblem` of pyramid level ``lv`` (shape ``s``)."""
+    area = (FULL_WIDTH / s[1]) ** 2  # level pixel area in full-resolution pixels
+    mask = np.zeros(s, bool)
+    b = max(cfg.border_px, 1)
+    mask[b:-b, b:-b] = True
+    return LevelProblem(
+        I_ref=cache.get(0, lv), z_lidar=z_lidar, frames=geoms[lv],
+        get_image=(lambda i, lv=lv: cache.get(i, lv)),
+        patch_size=cfg.patch_size if patch_size is None else patch_size,
+        patch_sigma=cfg.patch_sigma if patch_size is None else None, area=area,
+        photo_mask=mask, robust=cfg.robust, robust_scale=cfg.robust_scale,
+        exact_sampling=(s[0] * s[1] <= cfg.exact_sampling_max_pixels),
+    )
+
+
 def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:
     """Refine the reference depth with the explicit offset + confidence fields.
 
@@ -188,32 +212,42 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     state = None
     accepted_frac = 0.0
     use_search = cfg.search and cfg.use_offsets
-    start_level = n_levels - 1
+    t_search = 0.0
+    z_search = None  # LiDAR depth with the search's edge hypotheses, on level `search_lv`
+    search_lv = None
     if use_search:
+        # the search runs first, on the finest level at most search_max_width wide:
+        # the parallax of a depth edge is largest there, and the coarse levels
+        # then start from a baseline whose edges are already sharp
+        t0 = time.perf_counter()
         fits = [lv for lv, s in enumerate(shapes) if s[1] <= cfg.search_max_width]
-        start_level = fits[0] if fits else n_levels - 1
+        search_lv = fits[0] if fits else n_levels - 1
+        s = shapes[search_lv]
+        bar.set_postfix_str(f"level {search_lv} depth search")
+        z_lidar = (np.ones(s) if cfg.lidar_init == "constant_1m"
+                   else upsample_depth(zlow, s).astype(np.float64))
+        sp = _level_problem(cfg, cache, geoms, search_lv, s, z_lidar,
+                            patch_size=cfg.search_patch_size)
+        sframes = [geoms[search_lv][k] for k in search_idx]
+        sp.calibrate_scale(z_lidar, sframes)
+        lo = hi = None
+        if cfg.lidar_init == "constant_1m":
+            lo, hi = 0.15, 1.2
+        radius = cfg.search_window_px * s[1] / FULL_WIDTH
+        z_search, acc = plane_sweep(
+            sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
+            cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m, cfg.alpha,
+            lo=lo, hi=hi, progress=lambda: bar.update(cfg.search_candidates + 1))
+        accepted_frac = float(acc.mean())
+        t_search = time.perf_counter() - t0
     for step, lv in enumerate(reversed(range(n_levels))):
-        if lv > start_level:
-            continue
         s = shapes[lv]
         if cfg.lidar_init == "constant_1m":
             z_lidar = np.ones(s)
         else:
             z_lidar = upsample_depth(zlow, s).astype(np.float64)
-        I_ref = cache.get(0, lv)
-        area = (FULL_WIDTH / s[1]) ** 2 * (shape[1] / FULL_WIDTH) ** 0  # per 1440-px pixel
-        r = cfg.patch_size // 2
-        mask = np.zeros(s, bool)
-        b = max(cfg.border_px, 1)
-        mask[b:-b, b:-b] = True
-        problem = LevelProblem(
-            I_ref=I_ref, z_lidar=z_lidar, frames=geoms[lv],
-            get_image=(lambda i, lv=lv: cache.get(i, lv)),
-            patch_size=cfg.patch_size, patch_sigma=cfg.patch_sigma, area=area,
-            photo_mask=mask, robust=cfg.robust, robust_scale=cfg.robust_scale,
-            exact_sampling=(s[0] * s[1] <= cfg.exact_sampling_max_pixels),
-        )
-        wx, wy = edge_weights(I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
+        problem = _level_problem(cfg, cache, geoms, lv, s, z_lidar)
+        wx, wy = edge_weights(problem.I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
         wts = LevelWeights(
             alpha=cfg.alpha, beta=cfg.conf_prior_weight, lam=cfg.smooth_weight,
             kappa=cfg.conf_kappa, conf_min=cfg.conf_min,
@@ -222,35 +256,22 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
             linear_solver=cfg.linear_solver, cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter,
             depth_min=cfg.depth_min_m, wx=wx, wy=wy,
         )
+        if not cfg.use_offsets:
+            base = (np.full(s, float(np.median(z_lidar))) if state is None
+                    else _resize(state.base, s))
+        elif z_search is not None:
+            # offsets are relative to the search-corrected baseline: smoothing
+            # offsets to the blurred Z_avg would spread its edge blur sideways
+            base = z_search if lv == search_lv else _resize_depth(z_search, s)
+        else:
+            base = z_lidar.copy()
         init_c = None
         if state is None:
-            if cfg.use_offsets:
-                base = z_lidar.copy()
-            else:
-                base = np.full(s, float(np.median(z_lidar)))
-            z0 = base.copy()
-            if use_search:
-                bar.set_postfix_str(f"level {lv} depth search")
-                problem.calibrate_scale(z0)
-                sframes = [geoms[lv][k] for k in search_idx]
-                lo = hi = None
-                if cfg.lidar_init == "constant_1m":
-                    lo, hi = 0.15, 1.2
-                radius = cfg.search_window_px * s[1] / FULL_WIDTH * (FULL_WIDTH / shape[1])
-                z0, acc = depth_search(
-                    problem, z0, z_lidar, cfg.alpha, cfg.search_candidates, radius,
-                    cfg.search_margin_m, cfg.search_accept, sframes, lo=lo, hi=hi)
-                accepted_frac = float(acc.mean())
-                bar.update((cfg.search_candidates + 1) * len(sframes))
-            else:
-                acc = np.zeros(s, bool)
-            state = LevelState(dz=z0 - base, c=np.ones(s), base=base)
-            init_c = acc if wts.update_c else None
+            state = LevelState(dz=np.zeros(s), c=np.ones(s), base=base)
+            init_c = np.zeros(s, bool) if wts.update_c else None
         else:
-            z_prev = state.depth()
+            z_up = _resize(state.depth(), s)
             c_up = np.clip(_resize(state.c, s), cfg.conf_min, 1.0)
-            z_up = _resize(z_prev, s)
-            base = z_lidar.copy() if cfg.use_offsets else _resize(state.base, s)
             if not wts.update_c:
                 c_up = np.ones(s)
             state = LevelState(dz=(z_up - base) / c_up, c=c_up, base=base)
@@ -274,6 +295,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
         "zavg_seconds": t_zavg,
         "load_seconds": t_load,
         "search_accepted_fraction": accepted_frac,
+        "search_seconds": t_search,
         "frames_used": len(qry),
         "cache_mb": cache.nbytes() / 1e6,
     }

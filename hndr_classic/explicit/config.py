@@ -102,7 +102,18 @@ class ClassicConfig:
         Query frames used by the search (largest baselines first).
     search_accept : float
         A hypothesis replaces the LiDAR depth only if it lowers the pixel's cost
-        by more than ``search_accept * s^2``.
+        by more than ``search_accept * s^2`` (``s^2`` of the search level).
+    search_patch_size : int
+        Patch side of the search cost (odd). Smaller than ``patch_size``: a patch
+        straddling a depth edge matches neither side (measured on tabletop at
+        480x360: 5 / 7 / 11 px gave 29 / 31 / 38 mm mean winner error near edges
+        without shifting, 7 with shifting was best overall).
+    search_shift_px : int
+        Size of the minimum filter over the aggregated cost ("shiftable
+        windows"); 0 or 1 = off.
+    search_min_range_m : float
+        Only pixels whose LiDAR window spans more than this (a depth edge nearby)
+        may take a search hypothesis.
     max_frames_per_pass : int or None
         Cap on query frames in each Gauss-Newton pass (``None`` = all).
     border_px : int
@@ -138,12 +149,15 @@ class ClassicConfig:
     cg_maxiter: int = 200
     linear_solver: str = "cg"
     search: bool = True
-    search_max_width: int = 180
-    search_candidates: int = 16
-    search_window_px: float = 40.0
+    search_max_width: int = 720
+    search_candidates: int = 24
+    search_window_px: float = 72.0
     search_margin_m: float = 0.003
     search_frames: int = 12
-    search_accept: float = 0.1
+    search_accept: float = 0.02
+    search_patch_size: int = 7
+    search_shift_px: int = 5
+    search_min_range_m: float = 0.02
     max_frames_per_pass: int | None = None
     border_px: int = 0
     exact_sampling_max_pixels: int = 400_000
@@ -161,9 +175,10 @@ _CHOICES = {
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
-           "lm_damping", "search_margin_m", "search_window_px", "search_accept"}
+           "lm_damping", "search_margin_m", "search_window_px", "search_accept",
+           "search_min_range_m"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
-            "search_candidates": 2, "search_frames": 1, "border_px": 0,
+            "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0}
 
 
@@ -217,6 +232,9 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
         setattr(cfg, f.name, _coerce(f.name, getattr(cfg, f.name), getattr(defaults, f.name)))
     if cfg.patch_size < 1 or cfg.patch_size % 2 != 1:
         raise ConfigError(f"patch_size: must be a positive odd integer, got {cfg.patch_size}")
+    if cfg.search_patch_size < 1 or cfg.search_patch_size % 2 != 1:
+        raise ConfigError(
+            f"search_patch_size: must be a positive odd integer, got {cfg.search_patch_size}")
     if cfg.patch_sigma is not None and not cfg.patch_sigma > 0:
         raise ConfigError(f"patch_sigma: must be positive, got {cfg.patch_sigma}")
     for key, choices in _CHOICES.items():

@@ -24,7 +24,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy import ndimage
 
-from hndr_classic.explicit.model import LevelProblem
+from hndr_classic.explicit.model import LevelProblem, robust_rho, sample
 
 
 # ------------------------------------------------------------------ smoothness
@@ -361,4 +361,105 @@ def depth_search(problem: LevelProblem, z_init: np.ndarray, z_lidar: np.ndarray,
     acc_frac = ndimage.uniform_filter(accepted.astype(np.float64), 3)
     accepted &= acc_frac > 0.3
     z = np.where(accepted, z, z_init)
+    return z, accepted
+
+
+def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: int,
+                radius_px: float, margin_m: float, shift_px: int, accept: float,
+                min_range_m: float, alpha: float, lo=None, hi=None, progress=None):
+    """Per-pixel plane sweep between the local minimum and maximum of the LiDAR depth.
+
+    Near a depth edge the blurred phone depth ``Z_l`` mixes foreground and
+    background over about three blur sigmas, so the true depth of a pixel there is
+    found in ``Z_l`` a blur radius away, on its own side of the edge. Each pixel
+    therefore gets ``candidates`` fronto-parallel hypotheses spread uniformly over
+    ``[lo, hi]``, ``lo/hi = min/max of Z_l`` over a ``(2 r + 1)^2`` window
+    (``r = radius_px``) widened by ``margin_m + 2 %``; hypothesis ``k`` is the
+    per-pixel depth map ``lo + k (hi - lo) / (n - 1)``, which is warped densely into
+    every search frame (``problem.frame_residuals``' geometry, per-pixel depth, not
+    a constant shift). Its cost is the frame-averaged robust Gaussian-patch energy
+    (``problem.patch_size``), plus the LiDAR term, then a minimum filter of size
+    ``shift_px`` ("shiftable windows": a pixel may use a patch centred up to
+    ``shift_px // 2`` away; without it a background pixel next to a textured
+    foreground object takes the object's depth, its patch being dominated by the
+    object's texture: "foreground fattening").
+
+    A pixel takes the winning hypothesis (refined by a parabola through its
+    neighbours) only where
+
+    * ``Z_l`` varies by more than ``min_range_m`` in its window (a depth edge is
+      near: elsewhere ``Z_l`` is within the continuous refinement's reach and a
+      discrete winner on weak texture is more likely noise than signal), and
+    * the winner's cost is lower than that of ``Z_l`` itself by more than
+      ``accept * s^2`` (texture-dependent: on flat texture all hypotheses cost the
+      same and ``Z_l`` is kept).
+
+    Parameters
+    ----------
+    problem : LevelProblem
+        Level of the search (``s2`` must be set).
+    z_lidar : (H, W) array
+        The LiDAR depth ``Z_l`` (metres).
+    frames : list of FrameGeometry
+        Search frames.
+    progress : callable, optional
+        Called once per frame.
+
+    Returns
+    -------
+    z : (H, W) float64 array
+        ``Z_l`` with the accepted hypotheses.
+    accepted : (H, W) bool array
+    """
+    z_lidar = np.asarray(z_lidar, np.float64)
+    r = max(1, int(round(radius_px)))
+    zmin = ndimage.minimum_filter(z_lidar, size=2 * r + 1, mode="nearest")
+    zmax = ndimage.maximum_filter(z_lidar, size=2 * r + 1, mode="nearest")
+    if lo is None or hi is None:
+        lo = zmin * 0.98 - margin_m
+        hi = zmax * 1.02 + margin_m
+        lo = np.maximum(lo, 1e-3)
+    lo = np.broadcast_to(np.asarray(lo, np.float64), z_lidar.shape)
+    hi = np.broadcast_to(np.asarray(hi, np.float64), z_lidar.shape)
+    n = candidates
+    hyp = [(lo + (hi - lo) * (k / (n - 1))).astype(np.float32) for k in range(n)]
+    hyp.append(z_lidar.astype(np.float32))  # the LiDAR depth itself, last
+    costs = np.zeros((n + 1,) + z_lidar.shape, np.float32)
+    pm = problem.photo_mask.astype(np.float32)
+    s2 = problem.s2
+    for fg in frames:
+        # one frame at a time (streamed), every hypothesis against it
+        img = problem.get_image(fg.index)
+        rays = problem.rays(fg)
+        Hq, Wq = img.shape
+        for k, zk in enumerate(hyp):
+            uq, vq, _, _, front = fg.warp(zk, rays)
+            m = front & (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+            Wimg = sample(img, uq, vq, False)
+            e = (Wimg - problem.I_ref) * m
+            C = problem._G(e * e)
+            costs[k] += (robust_rho(C, s2, problem.robust) * pm).astype(np.float32)
+        if progress is not None:
+            progress()
+    costs /= max(len(frames), 1)
+    for k, zk in enumerate(hyp):
+        costs[k] += np.float32(alpha) * (zk - z_lidar.astype(np.float32)) ** 2
+        if shift_px > 1:
+            costs[k] = ndimage.minimum_filter(costs[k], size=shift_px, mode="nearest")
+    base_cost = costs[n]
+    cs = costs[:n]
+    k = np.argmin(cs, axis=0)
+    best = np.take_along_axis(cs, k[None], 0)[0]
+    kk = np.clip(k, 1, n - 2)
+    c_m = np.take_along_axis(cs, (kk - 1)[None], 0)[0].astype(np.float64)
+    c_0 = np.take_along_axis(cs, kk[None], 0)[0].astype(np.float64)
+    c_p = np.take_along_axis(cs, (kk + 1)[None], 0)[0].astype(np.float64)
+    den = c_m - 2 * c_0 + c_p
+    off = np.where(den > 1e-30, 0.5 * (c_m - c_p) / np.where(den > 1e-30, den, 1), 0.0)
+    interior = (k >= 1) & (k <= n - 2)
+    off = np.where(interior, np.clip(off, -0.5, 0.5), 0.0)
+    step = (hi - lo) / (n - 1)
+    z_best = lo + (np.where(interior, kk, k) + off) * step
+    accepted = ((base_cost - best) > accept * s2) & ((zmax - zmin) > min_range_m)
+    z = np.where(accepted, z_best, z_lidar)
     return z, accepted

@@ -64,6 +64,9 @@ class Sphere:
         pts = origin + np.where(np.isfinite(t), t, 0.0)[:, None] * dirs
         return t, (pts - c) / self.radius
 
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return np.asarray(self.centre, dtype=np.float64), float(self.radius)
+
 
 def _rotation(rotvec) -> np.ndarray:
     from hndr_classic.geometry.pose import so3_exp
@@ -170,10 +173,13 @@ def rays_near_sphere(origin: np.ndarray, dirs: np.ndarray, centre: np.ndarray,
     mask : (N,) bool array
         Conservative (tangent rays count as hits; hits behind the origin too).
     """
+    return _near_sphere(origin, dirs, np.einsum("ij,ij->i", dirs, dirs), centre, radius)
+
+
+def _near_sphere(origin, dirs, dirs_sq, centre, radius):
     oc = origin - centre
     b = dirs @ oc
-    a = np.einsum("ij,ij->i", dirs, dirs)
-    return b * b - a * (oc @ oc - (radius * 1.001) ** 2) >= 0
+    return b * b - dirs_sq * (oc @ oc - (radius * 1.001) ** 2) >= 0
 
 
 @dataclass
@@ -220,15 +226,23 @@ class AnalyticScene(Scene):
 
     def intersect(self, origin, dirs):
         origin = np.asarray(origin, dtype=np.float64)
-        dirs = np.asarray(dirs, dtype=np.float64)
+        # Culling runs in float32 (its 0.1 % radius margin dwarfs rounding); exact
+        # intersections in float64.
+        dirs32 = np.asarray(dirs, dtype=np.float32)
+        dirs = dirs32.astype(np.float64)
         best_t = np.full(len(dirs), np.inf)
         surface = np.full(len(dirs), -1, dtype=np.int16)
         normal = np.zeros((len(dirs), 3))
+        dirs_sq = np.einsum("ij,ij->i", dirs32, dirs32)
+        origin32 = origin.astype(np.float32)
         for k, prim in enumerate(self.primitives):
             if hasattr(prim, "bounding_sphere"):
-                # Boxes and cylinders cover a small part of the view: intersect only
-                # the rays through their bounding sphere.
-                idx = np.flatnonzero(rays_near_sphere(origin, dirs, *prim.bounding_sphere()))
+                # Objects cover a small part of the view: intersect only the rays
+                # through their bounding sphere.
+                centre, radius = prim.bounding_sphere()
+                near = _near_sphere(origin32, dirs32, dirs_sq, centre.astype(np.float32),
+                                    np.float32(radius))
+                idx = np.flatnonzero(near)
                 if not len(idx):
                     continue
                 t, n = prim.intersect(origin, dirs[idx])

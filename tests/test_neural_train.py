@@ -227,3 +227,48 @@ def test_paper_ablation_variants_run(small_bundle):
     assert k5.config["train"]["patch_size"] == 5
     with pytest.raises(ConfigError, match="lidar_init"):
         load_config("quick", overrides={"lidar_init": "zero"})
+
+
+def test_killed_cli_run_resumes_to_the_same_weights(small_bundle, tmp_path):
+    """SIGKILL a real ``hndr refine`` process after its first checkpoint, resume it,
+    and compare with an uninterrupted run (epochs do not enter the schedule, so a
+    1000-epoch run stopped at epoch k and resumed to k+2 equals a (k+2)-epoch run)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    base = {"preset": "quick", "num_samples": 256, "num_threads": 1}
+    long_cfg = tmp_path / "long.json"
+    long_cfg.write_text(json.dumps({**base, "epochs": 1000}))
+    work = tmp_path / "w"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "compare.cli", "refine", str(small_bundle.path), "--method",
+         "neural", "--config", str(long_cfg), "--out", str(tmp_path / "never.npz"),
+         "--work-dir", str(work), "--quiet", "--device", "cpu", "--seed", "3"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 90
+        while not (work / CHECKPOINT_NAME).exists():
+            assert proc.poll() is None and time.time() < deadline
+            time.sleep(0.05)
+        time.sleep(0.3)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    state = torch.load(work / CHECKPOINT_NAME, weights_only=True)   # never half-written
+    k = int(state["epoch"])
+    assert 1 <= k < 1000
+    overrides = {"num_samples": 256, "num_threads": 1, "epochs": k + 2}
+    resumed, _ = prepare_trainer(small_bundle, RefineRequest(
+        preset="quick", overrides=overrides, progress=False, seed=3, work_dir=str(work),
+        resume=True))
+    assert resumed.epoch == k
+    resumed.train()
+    fresh, _ = prepare_trainer(small_bundle, RefineRequest(
+        preset="quick", overrides=overrides, progress=False, seed=3))
+    fresh.train()
+    a, b = fresh.model.state_dict(), resumed.model.state_dict()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key

@@ -272,3 +272,21 @@ def test_killed_cli_run_resumes_to_the_same_weights(small_bundle, tmp_path):
     a, b = fresh.model.state_dict(), resumed.model.state_dict()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("overrides", [
+    {"offset_direction": "z"},
+    {"rgb_source": "reference", "median_size": 11},
+    {"downscale": 2, "patch_size": 5},
+    {"init": "constant", "learnable": False},
+])
+def test_config_variants_train_and_reconstruct(tmp_path, overrides):
+    path = tmp_path / "v.npz"
+    make_planes_bundle(path, num_frames=3, image_shape=(64, 48), depth_shape=(32, 24), seed=7)
+    b = load_bundle(path)
+    res = refine_neural(b, RefineRequest(
+        preset="quick", overrides={**FAST, "epochs": 2, "num_samples": 256, **overrides},
+        progress=False))
+    assert res.depth.shape == (64, 48) and np.isfinite(res.depth).all()
+    assert 0 <= res.confidence.min() and res.confidence.max() <= 1
+    assert np.abs(res.depth - res.extras["z_avg"]).max() < 0.1

@@ -110,7 +110,9 @@ class ClassicConfig:
         without shifting, 7 with shifting was best overall).
     search_shift_px : int
         Size of the minimum filter over the aggregated cost ("shiftable
-        windows"); 0 or 1 = off.
+        windows"); 0 or 1 = off. Measured at 480x360 (mean GT error):
+        tabletop 9.36 / 9.38 mm and motorcycle 6.33 / 5.93 mm with 5 / 3, the
+        textureless-region excess over Z_avg +0.22 / -0.22 mm on tabletop.
     search_min_range_m : float
         Only pixels whose LiDAR window spans more than this (a depth edge nearby)
         may take a search hypothesis.
@@ -156,7 +158,7 @@ class ClassicConfig:
     search_frames: int = 12
     search_accept: float = 0.02
     search_patch_size: int = 7
-    search_shift_px: int = 5
+    search_shift_px: int = 3
     search_min_range_m: float = 0.02
     max_frames_per_pass: int | None = None
     border_px: int = 0

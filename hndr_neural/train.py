@@ -177,13 +177,15 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     n_valid = int(valid.sum())
     if n_valid == 0:
         return None
-    vf = valid.to(dtype)
     # Gaussian-weighted squared colour difference, mean over RGB, in [0, 1] units.
     diff = patch_f - patch_r
     diff2 = (diff * diff).sum(dim=-1)                                # (M, K*K)
     photo_each = (diff2 @ weights) * (1.0 / (3 * 255.0**2))          # (M,)
-    photo = (photo_each * vf).sum() / n_valid
-    lidar = ((points_fq[:, 2] - z_q).square() * vf).sum() / n_valid
+    # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a
+    # degenerate one (a point behind the camera) cannot put NaN into the weights.
+    zero = photo_each.new_zeros(())
+    photo = torch.where(valid, photo_each, zero).sum() / n_valid
+    lidar = torch.where(valid, (points_fq[:, 2] - z_q).square(), zero).sum() / n_valid
     loss = photo + t.alpha * lidar
     return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
 

@@ -36,7 +36,7 @@ from hndr_classic.explicit.solver import (
 from hndr_classic.explicit.toy import make_toy_bundle
 from hndr_classic.geometry.projection import pixel_grid, reproject, reproject_jacobian_depth
 from hndr_classic.lidar import z_avg
-from hndr_classic.metrics import depth_metrics
+from hndr_classic.metrics import depth_metrics, evaluation_mask
 from hndr_classic.result import RefineRequest
 
 
@@ -239,3 +239,56 @@ def test_cli_refine_and_bad_config(toy, tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2 and "alpah: unknown config field" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------ plane sweep
+@pytest.fixture(scope="module")
+def tabletop(tmp_path_factory):
+    from hndr_classic.synth import SynthConfig, render_bundle
+
+    path = tmp_path_factory.mktemp("explicit_tt") / "tabletop.npz"
+    return load_bundle(render_bundle(SynthConfig(scene="tabletop", num_frames=30, scale=4,
+                                                 seed=1), path))
+
+
+def test_plane_sweep_recovers_depth_edges(tabletop):
+    """The per-pixel sweep between the local LiDAR min/max fixes much of the blur of
+    Z_avg at object silhouettes and leaves pixels away from depth edges alone
+    (seed 1, not the seed the defaults were measured on)."""
+    from scipy import ndimage
+
+    from hndr_classic.explicit.config import ClassicConfig
+    from hndr_classic.explicit.solver import plane_sweep
+    from hndr_classic.lidar import upsample_depth, z_avg_lowres
+
+    b, cfg = tabletop, ClassicConfig()
+    H, W = b.image_shape
+    zl = upsample_depth(z_avg_lowres(b)[0], (H, W)).astype(np.float64)
+    # the search frames of refine_classic: the largest baselines
+    base = b.baselines_m()
+    qs = sorted(range(1, b.num_frames), key=lambda i: -base[i])[: cfg.search_frames]
+    fgs = [FrameGeometry.from_pose(i, b.K[0], b.T_qry_from_ref(i), b.K[i]) for i in qs]
+    imgs = {i: grey(b.image(i)) for i in [0] + qs}
+    mask = np.zeros((H, W), bool)
+    mask[1:-1, 1:-1] = True
+    p = LevelProblem(imgs[0], zl, fgs, imgs.__getitem__, patch_size=cfg.search_patch_size,
+                     area=(1440 / W) ** 2, photo_mask=mask, exact_sampling=False)
+    p.calibrate_scale(zl)
+    z, acc = plane_sweep(p, zl, fgs, cfg.search_candidates, cfg.search_window_px * W / 1440,
+                         cfg.search_margin_m, cfg.search_shift_px, cfg.search_accept,
+                         cfg.search_min_range_m, cfg.alpha)
+    gt = b.gt_depth.astype(np.float64)
+    m = evaluation_mask(gt)
+    edge = np.hypot(*np.gradient(np.nan_to_num(gt, nan=2.0))) > 0.01
+    near = ndimage.binary_dilation(edge, iterations=12) & m
+    err_z = np.abs(zl - gt)[near].mean()
+    err_s = np.abs(z - gt)[near].mean()
+    print(f"near-edge GT MAE: Z_avg {err_z * 1e3:.1f} mm, sweep {err_s * 1e3:.1f} mm")
+    assert err_s < 0.8 * err_z, (err_s, err_z)
+    assert 0.02 < acc[m].mean() < 0.5
+    np.testing.assert_array_equal(z[~acc], zl[~acc])
+    # only where a depth edge is in the window
+    r = int(round(cfg.search_window_px * W / 1440))
+    span = (ndimage.maximum_filter(zl, 2 * r + 1, mode="nearest")
+            - ndimage.minimum_filter(zl, 2 * r + 1, mode="nearest"))
+    assert (span[acc] > cfg.search_min_range_m).all()

@@ -12,6 +12,9 @@ def test_defaults_match_paper():
     cfg = load_config()
     assert cfg.patch_size == 11 and cfg.alpha == 0.01 and cfg.patch_sigma is None
     assert cfg.use_offsets and cfg.lidar_init == "zavg"
+    # the search's own settings differ from the refinement's on purpose
+    assert cfg.search_patch_size < cfg.patch_size and cfg.search_alpha == 0.0
+    assert load_config(None, {"search_alpha": None}).search_alpha is None
 
 
 def test_json_then_overrides(tmp_path):
@@ -37,6 +40,12 @@ def test_json_then_overrides(tmp_path):
     ({"conf_min": 0}, "conf_min"),
     ({"linear_solver": "magic"}, "linear_solver"),
     ({"max_step_px": 0}, "max_step_px"),
+    ({"search_patch_size": 6}, "search_patch_size"),
+    ({"search_alpha": -0.1}, "search_alpha"),
+    ({"search_alpha": "0"}, "search_alpha"),
+    ({"lidar_target": "lidar"}, "lidar_target"),
+    ({"search_min_range_m": -1}, "search_min_range_m"),
+    ({"search_shift_px": -1}, "search_shift_px"),
 ])
 def test_bad_fields_rejected_naming_the_key(values, key):
     with pytest.raises(ConfigError) as exc:

@@ -236,7 +236,8 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
         radius = cfg.search_window_px * s[1] / FULL_WIDTH
         z_search, acc = plane_sweep(
             sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
-            cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m, cfg.alpha,
+            cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
+            cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
             lo=lo, hi=hi, progress=lambda: bar.update(cfg.search_candidates + 1))
         accepted_frac = float(acc.mean())
         t_search = time.perf_counter() - t0
@@ -265,6 +266,10 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
             base = z_search if lv == search_lv else _resize_depth(z_search, s)
         else:
             base = z_lidar.copy()
+        if z_search is not None and cfg.lidar_target == "search":
+            # the LiDAR term pulls toward the search-corrected LiDAR depth: at a
+            # silhouette Z_avg is a foreground/background mixture, not a measurement
+            problem.z_lidar = base
         init_c = None
         if state is None:
             state = LevelState(dz=np.zeros(s), c=np.ones(s), base=base)

@@ -164,11 +164,31 @@ def main(argv=None) -> int:
               f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
               f"{r['wall_s']:7.2f} {r['wall_s'] / max(r['zavg_s'], 1e-9):7.1f} "
               f"{r['rss_mb']:7.0f}")
-    print(f"targets: mae ratio <= {mae_target}, PE classic <= PE zavg, time <= {t_target} s"
-          + (", RSS <= 3000 MB" if full else ""))
+    print(f"targets: mae ratio <= {mae_target}, PE classic <= PE zavg, time <= {t_target} s, "
+          "textureless regions <= Z_avg + 0.2 mm" + (", RSS <= 3000 MB" if full else ""))
     for r in rows:
+        flat = r.get("textureless_excess_mm")
+        r["meets_textureless"] = None if flat is None else bool(flat <= 0.2)
+        flat_s = "n/a" if flat is None else ("OK" if r["meets_textureless"] else "MISS")
+        r["pe_halfway"] = bool(r["classic_pe_mse"]
+                               <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
         print(f"  {r['bundle']}: mae {'OK' if r['meets_mae'] else 'MISS'}, "
-              f"PE {'OK' if r['meets_pe'] else 'MISS'}, time {'OK' if r['meets_time'] else 'MISS'}")
+              f"PE {'OK' if r['meets_pe'] else 'MISS'}"
+              f"{' (half-way to GT: ' + ('yes' if r['pe_halfway'] else 'no') + ')'}, "
+              f"time {'OK' if r['meets_time'] else 'MISS'}, textureless {flat_s}")
+    # the same numbers as a Markdown table (docs/explicit-solver.md)
+    print(f"\n| bundle | Z_avg GT MAE mm | classic | ratio (target <= {mae_target}) | "
+          "PE MSE Z_avg / classic / GT | textureless excess mm (<= 0.2) | "
+          "time s (Z_avg s) | RSS MB |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        flat = r.get("textureless_excess_mm")
+        print(f"| {r['bundle']} | {r.get('zavg_gt_mae_mm', np.nan):.3f} | "
+              f"{r.get('classic_gt_mae_mm', np.nan):.3f} | {r['mae_ratio']:.2f} "
+              f"{'OK' if r['meets_mae'] else 'MISS'} | {r['zavg_pe_mse']:.2f} / "
+              f"{r['classic_pe_mse']:.2f} / {r['gt_pe_mse']:.2f} | "
+              f"{'n/a' if flat is None else f'{flat:+.3f}'} | {r['wall_s']:.1f} "
+              f"({r['zavg_s']:.2f}) | {r['rss_mb']:.0f} |")
     table = []
     if args.table:
         print("\nscaling (first scene): frames x resolution -> classic wall s (Z_avg s)")

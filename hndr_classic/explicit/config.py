@@ -64,6 +64,11 @@ class ClassicConfig:
         ``True``: unknowns are offsets to the LiDAR depth, ``z = Z_lidar + c dz``.
         ``False`` (ablation "direct depth"): ``z = z_const + dz`` with ``c = 1``,
         initialised at a constant depth (the median of ``Z_lidar``), no search.
+    lidar_target : str
+        What the LiDAR term pulls toward: ``"search"`` (default) the LiDAR depth
+        with the discrete search's accepted edge hypotheses (identical to
+        ``Z_avg`` away from depth edges), or ``"zavg"`` (the paper's term as is,
+        which near silhouettes pulls toward the blurred mixture of both sides).
     lidar_init : str
         ``"zavg"`` (the paper's Z_avg) or ``"constant_1m"`` (ablation "no LiDAR":
         Z_lidar = 1 m everywhere; combine with ``alpha = 0``).
@@ -103,6 +108,12 @@ class ClassicConfig:
     search_accept : float
         A hypothesis replaces the LiDAR depth only if it lowers the pixel's cost
         by more than ``search_accept * s^2`` (``s^2`` of the search level).
+    search_alpha : float or None
+        Weight of the LiDAR term inside the search cost (default 0; ``None`` =
+        ``alpha``; measured tabletop 0.62 -> 0.53, motorcycle 0.51 -> 0.46 x Z_avg
+        going from ``alpha`` = 0.01 to 0).
+        Near a silhouette ``Z_avg`` is a mixture of both sides, so this term
+        penalises exactly the hypotheses the search is for.
     search_patch_size : int
         Patch side of the search cost (odd). Smaller than ``patch_size``: a patch
         straddling a depth edge matches neither side (measured on tabletop at
@@ -142,6 +153,7 @@ class ClassicConfig:
     update_confidence: bool = True
     use_offsets: bool = True
     lidar_init: str = "zavg"
+    lidar_target: str = "search"
     min_level_width: int = 90
     max_levels: int = 4
     iterations: list = field(default_factory=lambda: [8, 5, 3, 2])
@@ -157,6 +169,7 @@ class ClassicConfig:
     search_margin_m: float = 0.003
     search_frames: int = 12
     search_accept: float = 0.02
+    search_alpha: float | None = 0.0
     search_patch_size: int = 7
     search_shift_px: int = 3
     search_min_range_m: float = 0.02
@@ -172,6 +185,7 @@ class ClassicConfig:
 _CHOICES = {
     "robust": ("cauchy", "huber", "none"),
     "lidar_init": ("zavg", "constant_1m"),
+    "lidar_target": ("search", "zavg"),
     "linear_solver": ("cg", "amg", "direct"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
@@ -191,6 +205,12 @@ def _type_name(f) -> str:
 def _coerce(name: str, value, default):
     """Check one field's type; returns the (possibly converted) value."""
     if name == "patch_sigma":
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number or null, got {value!r}")
+        return float(value)
+    if name == "search_alpha":
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -257,6 +277,9 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
             raise ConfigError(f"{key}: must be >= {lo}, got {getattr(cfg, key)}")
     if not 0 < cfg.conf_min <= 1:
         raise ConfigError(f"conf_min: must be in (0, 1], got {cfg.conf_min}")
+    if cfg.search_alpha is not None and not 0 <= cfg.search_alpha < float("inf"):
+        raise ConfigError(f"search_alpha: must be a finite number >= 0 or null, "
+                          f"got {cfg.search_alpha}")
     if cfg.max_frames_per_pass is not None and cfg.max_frames_per_pass < 1:
         raise ConfigError(f"max_frames_per_pass: must be >= 1 or null, got {cfg.max_frames_per_pass}")
     if cfg.smooth_min_weight > 1:

@@ -261,6 +261,9 @@ class Trainer:
         self.history: list[dict] = []
         if resume:
             self._try_resume()
+        elif self.checkpoint_path is not None and self.checkpoint_path.exists():
+            warnings.warn(f"work_dir: {self.checkpoint_path} exists and will be replaced "
+                          "(pass --resume to continue it)")
 
     # ------------------------------------------------------------ checkpoints
     @property

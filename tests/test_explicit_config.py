@@ -46,6 +46,8 @@ def test_json_then_overrides(tmp_path):
     ({"lidar_target": "lidar"}, "lidar_target"),
     ({"search_min_range_m": -1}, "search_min_range_m"),
     ({"search_shift_px": -1}, "search_shift_px"),
+    ({"fine_max_frames": 0}, "fine_max_frames"),
+    ({"fine_level_pixels": -5}, "fine_level_pixels"),
 ])
 def test_bad_fields_rejected_naming_the_key(values, key):
     with pytest.raises(ConfigError) as exc:

@@ -223,6 +223,18 @@ def test_ablation_switches_run(bundle, ov):
         assert res.config[k] == v
 
 
+def test_fine_levels_use_the_largest_baselines_only(bundle):
+    ov = {"iterations": [1], "fine_level_pixels": 3000, "fine_max_frames": 4,
+          "min_level_width": 16}
+    res = refine_classic(bundle, RefineRequest(progress=False, overrides=ov))
+    shapes = res.extras["level_shapes"]
+    frames = res.extras["level_frames"]
+    assert len(frames) == len(shapes) >= 2
+    for (h, w), n in zip(shapes, frames):
+        assert n == (4 if h * w > 3000 else bundle.num_frames - 1)
+    assert np.isfinite(res.depth).all()
+
+
 def test_cli_refine_and_bad_config(toy, tmp_path):
     out = tmp_path / "o.npz"
     r = subprocess.run([sys.executable, "-m", "compare.cli", "refine", str(toy), "--method",

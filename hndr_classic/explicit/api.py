@@ -182,7 +182,20 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     t_zavg = time.perf_counter() - t0
 
     n_q = len(qry)
-    total = n_q + sum((it + 1) * n_q for it in iters)  # upper bound with search
+    # query frames of each level's Gauss-Newton passes: all, except on levels
+    # larger than fine_level_pixels (full resolution), where a pass over 120
+    # frames costs ~45 s on this machine: the fine_max_frames largest baselines
+    base_mm = bundle.baselines_m()
+    order = sorted(range(n_q), key=lambda k: (-base_mm[qry[k]], qry[k]))
+    level_idx = {}
+    for lv, s in enumerate(shapes):
+        big = s[0] * s[1] > cfg.fine_level_pixels
+        if big and cfg.fine_max_frames is not None and n_q > cfg.fine_max_frames:
+            level_idx[lv] = sorted(order[: cfg.fine_max_frames])
+        else:
+            level_idx[lv] = list(range(n_q))
+    total = n_q + sum((it + 1) * len(level_idx[lv])
+                      for it, lv in zip(iters, reversed(range(n_levels))))
     if cfg.search and cfg.use_offsets:
         total += (cfg.search_candidates + 1) * min(cfg.search_frames, n_q)
     from tqdm.auto import tqdm
@@ -204,8 +217,6 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
                 i, level_intrinsics(K0, shape, s), T, level_intrinsics(bundle.K[i], shape, s)))
 
     # search frames: largest baselines first (deterministic)
-    base_mm = bundle.baselines_m()
-    order = sorted(range(n_q), key=lambda k: (-base_mm[qry[k]], qry[k]))
     search_idx = sorted(order[: min(cfg.search_frames, n_q)])
 
     logs: list[LevelLog] = []
@@ -280,7 +291,9 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
             if not wts.update_c:
                 c_up = np.ones(s)
             state = LevelState(dz=(z_up - base) / c_up, c=c_up, base=base)
+        lv_frames = [geoms[lv][k] for k in level_idx[lv]]
         state, d, log = solve_level(problem, state, wts, iters[step], level=lv,
+                                    frames=lv_frames,
                                     bar=bar, init_c=init_c)
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(s)
@@ -302,6 +315,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
         "search_accepted_fraction": accepted_frac,
         "search_seconds": t_search,
         "frames_used": len(qry),
+        "level_frames": [len(level_idx[lg.level]) for lg in logs],
         "cache_mb": cache.nbytes() / 1e6,
     }
     out_cfg = cfg.to_dict()

@@ -129,6 +129,13 @@ class ClassicConfig:
         may take a search hypothesis.
     max_frames_per_pass : int or None
         Cap on query frames in each Gauss-Newton pass (``None`` = all).
+    fine_max_frames : int or None
+        On levels with more than ``fine_level_pixels`` pixels the Gauss-Newton
+        passes use only this many query frames (largest baselines); ``None`` = all.
+        At 1920x1440 x 120 frames one pass over all frames took ~47 s here.
+    fine_level_pixels : int
+        Levels larger than this count as "fine" for ``fine_max_frames`` (default
+        0.5 M: the 960x720 and 1920x1440 levels; 480x360 uses all frames).
     border_px : int
         Pixels nearer than this to the image edge get no photometric term
         (their patches leave the image).
@@ -174,6 +181,8 @@ class ClassicConfig:
     search_shift_px: int = 3
     search_min_range_m: float = 0.02
     max_frames_per_pass: int | None = None
+    fine_max_frames: int | None = 30
+    fine_level_pixels: int = 500_000
     border_px: int = 0
     exact_sampling_max_pixels: int = 400_000
     depth_min_m: float = 0.05
@@ -195,7 +204,7 @@ _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "search_min_range_m"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
-            "exact_sampling_max_pixels": 0}
+            "exact_sampling_max_pixels": 0, "fine_level_pixels": 0}
 
 
 def _type_name(f) -> str:
@@ -216,7 +225,7 @@ def _coerce(name: str, value, default):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name}: expected a number or null, got {value!r}")
         return float(value)
-    if name == "max_frames_per_pass":
+    if name in ("max_frames_per_pass", "fine_max_frames"):
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, int):
@@ -280,6 +289,8 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
     if cfg.search_alpha is not None and not 0 <= cfg.search_alpha < float("inf"):
         raise ConfigError(f"search_alpha: must be a finite number >= 0 or null, "
                           f"got {cfg.search_alpha}")
+    if cfg.fine_max_frames is not None and cfg.fine_max_frames < 1:
+        raise ConfigError(f"fine_max_frames: must be >= 1 or null, got {cfg.fine_max_frames}")
     if cfg.max_frames_per_pass is not None and cfg.max_frames_per_pass < 1:
         raise ConfigError(f"max_frames_per_pass: must be >= 1 or null, got {cfg.max_frames_per_pass}")
     if cfg.smooth_min_weight > 1:

@@ -2,9 +2,10 @@
 
 Pipeline (docs/explicit-solver.md): load the config, compute ``Z_avg``, build grey
 image pyramids of every selected frame (streamed from the bundle one frame at a
-time, kept as uint8 at full resolution), run the discrete depth search on the
-coarsest level, then Levenberg-Marquardt with IRLS coarse to fine, carrying ``dz``
-and ``c`` up the pyramid.
+time, kept as uint16 R+G+B sums at full resolution), run the plane sweep near depth
+edges on the finest level at most ``search_max_width`` wide (giving the search-
+corrected baseline ``Z_s``), then Levenberg-Marquardt with IRLS coarse to fine over
+all levels, offsets relative to ``Z_s``, carrying ``z`` and ``c`` up the pyramid.
 """
 
 from __future__ import annotations

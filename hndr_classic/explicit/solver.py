@@ -2,13 +2,15 @@
 and the discrete depth search that precedes it.
 
 Objective of a level (docs/explicit-solver.md), unknowns ``dz``, ``c`` per pixel,
-``z = base + c dz`` (``base = Z_lidar`` with offsets, a constant without)::
+``z = base + c dz`` (``base = Z_s``, the search-corrected LiDAR depth, with offsets;
+a constant without; ``Z_lidar`` is the LiDAR term's target, ``Z_s`` by default)::
 
     E = a sum_x [ F(x; z) + alpha (z - Z_lidar)^2 + beta (c - c0)^2 ]
         + lambda_s sum_(x,y) w_xy (dz_x - dz_y)^2
 
 ``F`` is the frame-averaged robust patch energy (:class:`~.model.LevelProblem`).
-Each iteration streams the frames once (IRLS weights and Gauss-Newton terms at the
+The discrete search that precedes it is :func:`plane_sweep`. Each iteration
+streams the frames once (IRLS weights and Gauss-Newton terms at the
 current depth), solves the sparse ``dz`` system (diagonal + weighted Laplacian),
 then updates ``c`` in closed form per pixel. A step that raises ``E`` is rejected
 at the next pass and retried with more damping.
@@ -302,68 +304,6 @@ def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterat
 
 
 # ------------------------------------------------------------------ search
-def depth_search(problem: LevelProblem, z_init: np.ndarray, z_lidar: np.ndarray,
-                 alpha: float, candidates: int, radius_px: float, margin_m: float,
-                 accept: float, frames=None, lo=None, hi=None):
-    """Discrete search over the depths found in each pixel's neighbourhood.
-
-    Near depth edges the blurred LiDAR depth mixes foreground and background, so
-    the continuous refinement (whose basin is a fraction of a pixel of parallax)
-    would start centimetres off. For each pixel the hypotheses span
-    ``[min_r Z, max_r Z]`` (min/max filter of the LiDAR depth over a radius ``r``)
-    widened by ``margin_m + 2 %``, uniformly; every hypothesis is scored with the
-    frame-averaged robust patch energy plus the LiDAR term, and the best one
-    replaces ``z_init`` where it beats ``z_init``'s cost by more than
-    ``accept * s^2``.
-
-    Returns
-    -------
-    z : (H, W) float64 array
-    accepted : (H, W) bool array
-    """
-    if lo is None or hi is None:
-        r = max(1, int(round(radius_px)))
-        size = 2 * r + 1
-        lo = ndimage.minimum_filter(z_lidar, size=size, mode="nearest")
-        hi = ndimage.maximum_filter(z_lidar, size=size, mode="nearest")
-        lo = np.minimum(lo, z_init) * 0.98 - margin_m
-        hi = np.maximum(hi, z_init) * 1.02 + margin_m
-    lo = np.broadcast_to(np.asarray(lo, np.float64), z_init.shape)
-    hi = np.broadcast_to(np.asarray(hi, np.float64), z_init.shape)
-    base_cost = problem.patch_cost(z_init, frames) + alpha * (z_init - z_lidar) ** 2
-    best = base_cost.copy()
-    best_z = np.asarray(z_init, np.float64).copy()
-    costs = []
-    for m in range(candidates):
-        zm = lo + (hi - lo) * (m / (candidates - 1))
-        cm = problem.patch_cost(zm, frames) + alpha * (zm - z_lidar) ** 2
-        costs.append(cm)
-        better = cm < best
-        best = np.where(better, cm, best)
-        best_z = np.where(better, zm, best_z)
-    # sub-hypothesis refinement: parabola through the best and its neighbours
-    costs = np.stack(costs)
-    k = np.argmin(costs, axis=0)
-    kk = np.clip(k, 1, candidates - 2)
-    c_m = np.take_along_axis(costs, (kk - 1)[None], 0)[0]
-    c_0 = np.take_along_axis(costs, kk[None], 0)[0]
-    c_p = np.take_along_axis(costs, (kk + 1)[None], 0)[0]
-    den = c_m - 2 * c_0 + c_p
-    off = np.where(den > 1e-30, 0.5 * (c_m - c_p) / np.where(den > 1e-30, den, 1), 0.0)
-    off = np.clip(off, -0.5, 0.5)
-    step = (hi - lo) / (candidates - 1)
-    z_par = lo + (kk + off) * step
-    interior = (k >= 1) & (k <= candidates - 2)
-    best_z = np.where(interior & (best < base_cost), z_par, best_z)
-    accepted = (base_cost - best) > accept * problem.s2
-    z = np.where(accepted, best_z, z_init)
-    # isolated acceptances are more likely false matches than real edges
-    acc_frac = ndimage.uniform_filter(accepted.astype(np.float64), 3)
-    accepted &= acc_frac > 0.3
-    z = np.where(accepted, z, z_init)
-    return z, accepted
-
-
 def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: int,
                 radius_px: float, margin_m: float, shift_px: int, accept: float,
                 min_range_m: float, alpha: float, lo=None, hi=None, progress=None):

@@ -155,3 +155,28 @@ def test_image_gradients():
     rgbimg = np.stack([img, -img], -1)
     gu3, gv3 = image_gradients(rgbimg)
     assert gu3.shape == rgbimg.shape and np.allclose(gu3[..., 1], -gu)
+
+
+def test_bilinear_interpolate_matches_bilinear_sample_and_its_gradient_fd():
+    from hndr_classic.geometry.sampling import (
+        bilinear_interpolate,
+        bilinear_interpolate_grad,
+        bilinear_sample,
+    )
+
+    rng = np.random.default_rng(3)
+    img = rng.random((23, 31)).astype(np.float64)
+    u = rng.uniform(0.2, 29.8, size=500)
+    v = rng.uniform(0.2, 21.8, size=500)
+    ref, valid = bilinear_sample(img, np.stack([u, v], -1))
+    assert valid.all()
+    np.testing.assert_allclose(bilinear_interpolate(img, u, v), ref, atol=1e-5)
+    val, gu, gv = bilinear_interpolate_grad(img, u, v)
+    np.testing.assert_allclose(val, bilinear_interpolate(img, u, v), atol=1e-12)
+    h = 1e-6
+    # Finite differences inside a bilinear cell equal the analytic derivative.
+    inside = (np.abs(u - np.round(u)) > 1e-3) & (np.abs(v - np.round(v)) > 1e-3)
+    fd_u = (bilinear_interpolate(img, u + h, v) - bilinear_interpolate(img, u - h, v)) / (2 * h)
+    fd_v = (bilinear_interpolate(img, u, v + h) - bilinear_interpolate(img, u, v - h)) / (2 * h)
+    np.testing.assert_allclose(gu[inside], fd_u[inside], atol=1e-6)
+    np.testing.assert_allclose(gv[inside], fd_v[inside], atol=1e-6)

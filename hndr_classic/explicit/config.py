@@ -141,7 +141,7 @@ class ClassicConfig:
         (their patches leave the image).
     exact_sampling_max_pixels : int
         Levels with at most this many pixels use exact float bilinear sampling;
-        larger ones use ``cv2.remap`` (1/32 px coordinate quantisation).
+        larger ones use ``cv2.remap`` (faster; exact on float32 in the OpenCV used here, 1/32 px quantised in older builds).
     depth_min_m : float
         Clamp of the refined depth (the paper's code clamps at 0.05 m).
     """

@@ -28,6 +28,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from hndr_classic.geometry.sampling import bilinear_interpolate as bilinear_exact
+from hndr_classic.geometry.sampling import bilinear_interpolate_grad as bilinear_exact_grad
+
 from hndr_classic.geometry.sampling import gaussian_filter_image, gaussian_patch_weights
 
 
@@ -106,71 +109,8 @@ class FrameGeometry:
 
 
 # --------------------------------------------------------------------- sampling
-def bilinear_exact(image: np.ndarray, uq: np.ndarray, vq: np.ndarray) -> np.ndarray:
-    """Exact float bilinear sampling of a 2-D float32 image (replicate border).
-
-    Same pixel-centre convention as ``cv2.remap``; unlike it, coordinates are not
-    quantised to 1/32 px.
-    """
-    H, W = image.shape
-    u = np.clip(uq, 0.0, W - 1.0)
-    v = np.clip(vq, 0.0, H - 1.0)
-    u0 = np.minimum(u.astype(np.int32), W - 2)
-    v0 = np.minimum(v.astype(np.int32), H - 2)
-    fu = u - u0
-    fv = v - v0
-    flat = image.ravel()
-    i00 = v0 * W + u0
-    p00 = flat[i00]
-    p01 = flat[i00 + 1]
-    p10 = flat[i00 + W]
-    p11 = flat[i00 + W + 1]
-    top = p00 + (p01 - p00) * fu
-    bot = p10 + (p11 - p10) * fu
-    out = top + (bot - top) * fv
-    return out if image.dtype == np.float64 else out.astype(np.float32)
-
-
-def bilinear_exact_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray):
-    """Exact bilinear sample and its exact derivatives w.r.t. ``u`` and ``v``.
-
-    The derivative of the bilinear interpolant inside a cell,
-    ``dI/du = (1 - fv) (p01 - p00) + fv (p11 - p10)`` (and likewise for ``v``), is the
-    derivative that casadi's ``linear`` interpolant and a finite difference see;
-    central differences of the image would underestimate it on fine texture
-    (gain ``sin(w) / w``) and differently for every epipolar direction.
-
-    Returns
-    -------
-    value, d_du, d_dv : (H, W) arrays (float32 for float32 input)
-    """
-    H, W = image.shape
-    u = np.clip(uq, 0.0, W - 1.0)
-    v = np.clip(vq, 0.0, H - 1.0)
-    u0 = np.minimum(u.astype(np.int32), W - 2)
-    v0 = np.minimum(v.astype(np.int32), H - 2)
-    fu = u - u0
-    fv = v - v0
-    flat = image.ravel()
-    i00 = v0 * W + u0
-    p00 = flat[i00]
-    p01 = flat[i00 + 1]
-    p10 = flat[i00 + W]
-    p11 = flat[i00 + W + 1]
-    dtop = p01 - p00
-    dbot = p11 - p10
-    top = p00 + dtop * fu
-    bot = p10 + dbot * fu
-    val = top + (bot - top) * fv
-    gu = dtop + (dbot - dtop) * fv
-    gv = bot - top
-    if image.dtype != np.float64:
-        return val.astype(np.float32), gu.astype(np.float32), gv.astype(np.float32)
-    return val, gu, gv
-
-
 def remap_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray):
-    """:func:`bilinear_exact_grad` with ``cv2.remap`` (1/32 px quantised, fast).
+    """:func:`bilinear_exact_grad` with ``cv2.remap`` (fast; exact on float32 in current OpenCV, 1/32 px quantised in older builds).
 
     ``dI/du`` is the forward difference along rows interpolated only along ``v``
     (sampled at ``floor(u)``), and likewise for ``v``.
@@ -187,23 +127,10 @@ def remap_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray):
 
 
 def sample(image: np.ndarray, uq: np.ndarray, vq: np.ndarray, exact: bool) -> np.ndarray:
-    """Bilinear sample: exact, or ``cv2.remap`` (fast, 1/32 px quantised)."""
+    """Bilinear sample: exact, or ``cv2.remap`` (fast; see :func:`remap_grad`)."""
     if exact:
         return bilinear_exact(image, uq, vq)
     return cv2.remap(image, uq, vq, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-
-
-def central_gradients(img: np.ndarray):
-    """Central differences (one-sided at the border), float32."""
-    gu = np.empty_like(img)
-    gv = np.empty_like(img)
-    gu[:, 1:-1] = (img[:, 2:] - img[:, :-2]) * 0.5
-    gu[:, 0] = img[:, 1] - img[:, 0]
-    gu[:, -1] = img[:, -1] - img[:, -2]
-    gv[1:-1] = (img[2:] - img[:-2]) * 0.5
-    gv[0] = img[1] - img[0]
-    gv[-1] = img[-1] - img[-2]
-    return gu, gv
 
 
 # ------------------------------------------------------------------ robust loss

@@ -44,9 +44,10 @@ def bilinear_sample(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bilinearly sample an image at continuous pixel coordinates.
 
-    Exact float arithmetic: unlike ``cv2.remap``, which quantises coordinates to
-    1/32 px (about 0.5 mm of depth at hand-shake baselines), the weights here are
-    computed in float64. The pixel-centre convention is the same as ``remap``.
+    Weights are computed in float64 from the coordinates, for any image dtype; the
+    pixel-centre convention is that of ``cv2.remap`` (which, on uint8 input, rounds
+    its output to integers, and in older OpenCV builds quantises coordinates to
+    1/32 px).
 
     Parameters
     ----------
@@ -93,11 +94,86 @@ def bilinear_sample(
     return out.reshape(*lead, image.shape[2]), valid.reshape(lead)
 
 
+def bilinear_interpolate(image: np.ndarray, uq: np.ndarray, vq: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of a single-channel float image, replicate border.
+
+    The fast 2-D kernel of :func:`bilinear_sample` without validity masks, for dense
+    coordinate maps inside solvers. Its derivative is :func:`bilinear_interpolate_grad`.
+
+    Parameters
+    ----------
+    image : (H, W) float32 or float64 array
+    uq, vq : (...) arrays
+        ``(u, v)`` coordinates; clipped to the image.
+
+    Returns
+    -------
+    values : (...) array, float32 unless ``image`` is float64
+    """
+    H, W = image.shape
+    u = np.clip(uq, 0.0, W - 1.0)
+    v = np.clip(vq, 0.0, H - 1.0)
+    u0 = np.minimum(u.astype(np.int32), W - 2)
+    v0 = np.minimum(v.astype(np.int32), H - 2)
+    fu = u - u0
+    fv = v - v0
+    flat = image.ravel()
+    i00 = v0 * W + u0
+    p00 = flat[i00]
+    p01 = flat[i00 + 1]
+    p10 = flat[i00 + W]
+    p11 = flat[i00 + W + 1]
+    top = p00 + (p01 - p00) * fu
+    bot = p10 + (p11 - p10) * fu
+    out = top + (bot - top) * fv
+    return out if image.dtype == np.float64 else out.astype(np.float32)
+
+
+def bilinear_interpolate_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray):
+    """Exact bilinear sample and its exact derivatives w.r.t. ``u`` and ``v``.
+
+    The derivative of the bilinear interpolant inside a cell,
+    ``dI/du = (1 - fv) (p01 - p00) + fv (p11 - p10)`` (and likewise for ``v``), is the
+    derivative that casadi's ``linear`` interpolant and a finite difference see;
+    central differences of the image would underestimate it on fine texture
+    (gain ``sin(w) / w``) and differently for every epipolar direction.
+
+    Returns
+    -------
+    value, d_du, d_dv : (H, W) arrays (float32 for float32 input)
+    """
+    H, W = image.shape
+    u = np.clip(uq, 0.0, W - 1.0)
+    v = np.clip(vq, 0.0, H - 1.0)
+    u0 = np.minimum(u.astype(np.int32), W - 2)
+    v0 = np.minimum(v.astype(np.int32), H - 2)
+    fu = u - u0
+    fv = v - v0
+    flat = image.ravel()
+    i00 = v0 * W + u0
+    p00 = flat[i00]
+    p01 = flat[i00 + 1]
+    p10 = flat[i00 + W]
+    p11 = flat[i00 + W + 1]
+    dtop = p01 - p00
+    dbot = p11 - p10
+    top = p00 + dtop * fu
+    bot = p10 + dbot * fu
+    val = top + (bot - top) * fv
+    gu = dtop + (dbot - dtop) * fv
+    gv = bot - top
+    if image.dtype != np.float64:
+        return val.astype(np.float32), gu.astype(np.float32), gv.astype(np.float32)
+    return val, gu, gv
+
+
 def remap_image(image: np.ndarray, map_u: np.ndarray, map_v: np.ndarray) -> np.ndarray:
     """Resample a whole image at a dense coordinate map with ``cv2.remap``.
 
-    Fast, but ``remap`` quantises coordinates to 1/32 px: use it for pictures and
-    rectification, and :func:`bilinear_sample` wherever sub-pixel parallax matters.
+    The image is converted to float32 first: ``remap`` rounds uint8 outputs to
+    integers, which would erase sub-level interpolation. With float32 input and maps,
+    the OpenCV builds used here interpolate exactly (checked in the tests against
+    :func:`bilinear_sample`); older builds quantise coordinates to 1/32 px.
 
     Parameters
     ----------

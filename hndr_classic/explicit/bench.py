@@ -132,6 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write all numbers to this file")
     args = ap.parse_args(argv)
 
+    from hndr_classic.bundle import load_bundle
+
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     overrides = json.loads(Path(args.config).read_text()) if args.config else {}
@@ -146,38 +148,53 @@ def main(argv=None) -> int:
         ev = evaluate(bp, out)
         row = {"bundle": bp.name, **run, **ev}
         rows.append(row)
-    full = any("s1" in r["bundle"] for r in rows)
-    mae_target = 0.5 if full else 0.8
-    t_target = 120.0 if full else 10.0
+    # Targets of issue 3 depend on the setting: full resolution (1920x1440, 120
+    # frames) or the 480x360 / 30-frame one. Read each bundle's size from its file
+    # rather than from its name.
+    for r, bp in zip(rows, bundles):
+        with load_bundle(bp, warn=False) as b:
+            r["image_shape"] = list(b.image_shape)
+            r["num_frames"] = b.num_frames
+        full = r["image_shape"][1] >= 1440
+        r["setting"] = "full" if full else "reduced"
+        r["mae_target"] = 0.5 if full else 0.8
+        r["time_target_s"] = 120.0 if full else 10.0
+        r["rss_target_mb"] = 3000.0 if full else None
     print(f"\n{'bundle':34s} {'zavg mm':>8s} {'classic':>8s} {'ratio':>6s} {'PE zavg':>8s} "
           f"{'PE cls':>8s} {'PE gt':>8s} {'flat+mm':>7s} {'t zavg':>7s} {'t cls':>7s} "
           f"{'x zavg':>7s} {'RSS MB':>7s}")
     for r in rows:
         ratio = r.get("classic_gt_mae_mm", np.nan) / r.get("zavg_gt_mae_mm", np.nan)
         r["mae_ratio"] = ratio
-        r["meets_mae"] = bool(ratio <= mae_target)
+        r["meets_mae"] = bool(ratio <= r["mae_target"])
         r["meets_pe"] = bool(r["classic_pe_mse"] <= r["zavg_pe_mse"])
-        r["meets_time"] = bool(r["wall_s"] <= t_target)
+        r["meets_time"] = bool(r["wall_s"] <= r["time_target_s"])
+        r["meets_rss"] = None if r["rss_target_mb"] is None else bool(
+            r["rss_mb"] <= r["rss_target_mb"])
         print(f"{r['bundle']:34s} {r.get('zavg_gt_mae_mm', np.nan):8.3f} "
               f"{r.get('classic_gt_mae_mm', np.nan):8.3f} {ratio:6.2f} {r['zavg_pe_mse']:8.3f} "
               f"{r['classic_pe_mse']:8.3f} {r['gt_pe_mse']:8.3f} "
               f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
               f"{r['wall_s']:7.2f} {r['wall_s'] / max(r['zavg_s'], 1e-9):7.1f} "
               f"{r['rss_mb']:7.0f}")
-    print(f"targets: mae ratio <= {mae_target}, PE classic <= PE zavg, time <= {t_target} s, "
-          "textureless regions <= Z_avg + 0.2 mm" + (", RSS <= 3000 MB" if full else ""))
+    print("targets: full resolution: mae ratio <= 0.5, time <= 120 s, RSS <= 3000 MB; "
+          "480x360: mae ratio <= 0.8, time <= 10 s; both: PE classic <= PE zavg, "
+          "textureless regions <= Z_avg + 0.2 mm")
     for r in rows:
         flat = r.get("textureless_excess_mm")
         r["meets_textureless"] = None if flat is None else bool(flat <= 0.2)
         flat_s = "n/a" if flat is None else ("OK" if r["meets_textureless"] else "MISS")
         r["pe_halfway"] = bool(r["classic_pe_mse"]
                                <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
-        print(f"  {r['bundle']}: mae {'OK' if r['meets_mae'] else 'MISS'}, "
-              f"PE {'OK' if r['meets_pe'] else 'MISS'}"
+        rss_s = "" if r["meets_rss"] is None else f", RSS {'OK' if r['meets_rss'] else 'MISS'}"
+        print(f"  {r['bundle']} ({r['setting']} {r['image_shape'][0]}x{r['image_shape'][1]}, "
+              f"{r['num_frames']} frames): mae {'OK' if r['meets_mae'] else 'MISS'} "
+              f"(<= {r['mae_target']}), PE {'OK' if r['meets_pe'] else 'MISS'}"
               f"{' (half-way to GT: ' + ('yes' if r['pe_halfway'] else 'no') + ')'}, "
-              f"time {'OK' if r['meets_time'] else 'MISS'}, textureless {flat_s}")
+              f"time {'OK' if r['meets_time'] else 'MISS'} (<= {r['time_target_s']:.0f} s)"
+              f"{rss_s}, textureless {flat_s}")
     # the same numbers as a Markdown table (docs/explicit-solver.md)
-    print(f"\n| bundle | Z_avg GT MAE mm | classic | ratio (target <= {mae_target}) | "
+    print("\n| bundle | Z_avg GT MAE mm | classic | ratio (target) | "
           "PE MSE Z_avg / classic / GT | textureless excess mm (<= 0.2) | "
           "time s (Z_avg s) | RSS MB |")
     print("|---|---|---|---|---|---|---|---|")
@@ -185,7 +202,8 @@ def main(argv=None) -> int:
         flat = r.get("textureless_excess_mm")
         print(f"| {r['bundle']} | {r.get('zavg_gt_mae_mm', np.nan):.3f} | "
               f"{r.get('classic_gt_mae_mm', np.nan):.3f} | {r['mae_ratio']:.2f} "
-              f"{'OK' if r['meets_mae'] else 'MISS'} | {r['zavg_pe_mse']:.2f} / "
+              f"(<= {r['mae_target']}) {'OK' if r['meets_mae'] else 'MISS'} | "
+              f"{r['zavg_pe_mse']:.2f} / "
               f"{r['classic_pe_mse']:.2f} / {r['gt_pe_mse']:.2f} | "
               f"{'n/a' if flat is None else f'{flat:+.3f}'} | {r['wall_s']:.1f} "
               f"({r['zavg_s']:.2f}) | {r['rss_mb']:.0f} |")

@@ -163,10 +163,12 @@ class RuntimeConfig:
         ``torch.use_deterministic_algorithms`` during training (CPU runs are then
         bit-reproducible for a seed).
     num_threads : int
-        CPU threads for torch during the run. 0 = auto: 1 thread when the machine is
-        already busy (1-minute load average >= 1), else torch's default. On a shared
-        2-core machine 1 thread was measured 16x faster than 2 (no spinning on busy
-        cores).
+        CPU threads for torch during the run (1). A fixed count keeps CPU runs
+        bit-reproducible for a seed whatever the machine's load (reductions split
+        across threads round differently); on the shared 2-core machine 1 thread was
+        also measured up to 16x faster than 2 (no spinning on busy cores).
+        0 = auto: 1 thread when the machine is already busy (1-minute load average
+        >= 1), else torch's default.
     """
 
     device: str = "auto"
@@ -174,7 +176,7 @@ class RuntimeConfig:
     checkpoint_every: int = 1
     log_csv: bool = True
     deterministic: bool = True
-    num_threads: int = 0
+    num_threads: int = 1
 
 
 @dataclass

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from compare.harness import OK, main_record, view_record
+from compare.harness import OK, main_record
 from hndr_classic.atomic import atomic_open, atomic_path
 
 #: Reference-image gradient magnitude (grey levels / px) from which a pixel is textured.

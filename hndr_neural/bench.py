@@ -72,6 +72,18 @@ def time_epoch_overhead(trainer) -> float:
     return time.perf_counter() - t0
 
 
+def time_reconstruction(trainer, bundle) -> float:
+    """Seconds of one full-grid reconstruction from ``Z_avg`` (device-synchronised)."""
+    from hndr_classic.lidar import z_avg
+
+    z0 = z_avg(bundle)
+    _sync(trainer.device)
+    t0 = time.perf_counter()
+    trainer.reconstruct(z0)
+    _sync(trainer.device)
+    return time.perf_counter() - t0
+
+
 def make_trainer(bundle_path, frames, overrides, device, threads):
     import torch
 
@@ -96,7 +108,6 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
     """Run the benchmark and return its numbers (see the module docstring)."""
     import torch
 
-    from hndr_classic.lidar import z_avg
     from hndr_neural.synthetic import make_planes_bundle
 
     overrides = {"num_threads": threads}
@@ -138,12 +149,7 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
             out["full_epoch_s_estimated"] = step * (frames - 1) + over
             out["full_images_uint8_mb_estimated"] = frames * 1920 * 1440 * 3 / 2**20
             if recon:
-                z0 = z_avg(b)
-                _sync(tr.device)
-                t0 = time.perf_counter()
-                tr.reconstruct(z0)
-                _sync(tr.device)
-                out["full_reconstruct_s"] = time.perf_counter() - t0
+                out["full_reconstruct_s"] = time_reconstruction(tr, b)
             if tr.device.type == "cuda":
                 out["cuda_peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
             del tr, b

@@ -41,8 +41,12 @@ def main(argv=None) -> int:
         print(json.dumps(out))
         return 1
     out["gpu"] = torch.cuda.get_device_name(0) if dev == "cuda" else None
-    from hndr_classic.lidar import z_avg
-    from hndr_neural.bench import _sync, make_trainer, time_epoch_overhead, time_steps
+    from hndr_neural.bench import (
+        make_trainer,
+        time_epoch_overhead,
+        time_reconstruction,
+        time_steps,
+    )
     from hndr_neural.synthetic import make_planes_bundle
     from hndr_neural.train import epoch_generator, training_step
 
@@ -66,12 +70,7 @@ def main(argv=None) -> int:
             out["full_epoch_overhead_s"] = over
             out["paper_200_epochs_min"] = out["full_epoch_s"] * 200 / 60
             if not args.no_recon:
-                z0 = z_avg(b)
-                _sync(tr.device)
-                t0 = time.perf_counter()
-                tr.reconstruct(z0)
-                _sync(tr.device)
-                out["full_reconstruct_s"] = time.perf_counter() - t0
+                out["full_reconstruct_s"] = time_reconstruction(tr, b)
             if dev == "cuda":
                 out["cuda_peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
             if not args.no_compare:

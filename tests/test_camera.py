@@ -164,3 +164,12 @@ def test_intrinsics_params_and_validation():
         scale_intrinsics(K, 0.0)
     assert camera.FULL_IMAGE_SHAPE == (1920, 1440)
     assert camera.DEPTH_SHAPE == (256, 192)
+
+
+def test_scale_intrinsics_separate_row_scale():
+    K = np.array([[400.0, 0, 180.2], [0, 401.0, 240.7], [0, 0, 1]])
+    Ks = scale_intrinsics(K, 0.5, 0.25)
+    assert Ks[0, 0] == 200.0 and Ks[1, 1] == 401.0 * 0.25
+    assert Ks[0, 2] == (180.2 + 0.5) * 0.5 - 0.5
+    assert Ks[1, 2] == (240.7 + 0.5) * 0.25 - 0.5
+    np.testing.assert_array_equal(scale_intrinsics(K, 0.5, 0.5), scale_intrinsics(K, 0.5))

@@ -28,6 +28,7 @@ from hndr_classic.explicit.solver import (
     edge_weights,
     solve_level,
 )
+from hndr_classic.geometry.camera import scale_intrinsics
 from hndr_classic.lidar import select_frames, upsample_depth, z_avg_lowres
 from hndr_classic.result import DepthResult, RefineRequest
 
@@ -49,15 +50,9 @@ def level_shapes(shape, cfg: ClassicConfig) -> list[tuple[int, int]]:
 
 
 def level_intrinsics(K: np.ndarray, shape, level_shape) -> np.ndarray:
-    """Intrinsics of an area-resized image (separate row and column scales)."""
-    sy = level_shape[0] / shape[0]
-    sx = level_shape[1] / shape[1]
-    out = np.array(K, dtype=np.float64)
-    out[0, 0] *= sx
-    out[1, 1] *= sy
-    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return out
+    """Intrinsics of a pyramid level: ``K`` area-resized from ``shape`` (H, W) to
+    ``level_shape`` (h, w), with separate row and column scales."""
+    return scale_intrinsics(K, level_shape[1] / shape[1], level_shape[0] / shape[0])
 
 
 def grey(img_uint8: np.ndarray) -> np.ndarray:

@@ -118,7 +118,7 @@ def landscape_intrinsics(K_portrait: np.ndarray, image_width: int) -> np.ndarray
     )
 
 
-def scale_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
+def scale_intrinsics(K: np.ndarray, scale: float, scale_rows: float | None = None) -> np.ndarray:
     """Intrinsics of an image resized by ``scale`` with area alignment.
 
     Pixel centres map as ``u' = (u + 0.5) * scale - 0.5`` (the alignment of
@@ -129,20 +129,25 @@ def scale_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
     ----------
     K : (3, 3) array
     scale : float
-        New size / old size, e.g. ``0.25`` for a 4x smaller image.
+        New size / old size along columns (``u``, x), e.g. ``0.25`` for a 4x smaller
+        image.
+    scale_rows : float, optional
+        New size / old size along rows (``v``, y), for a resize whose two integer
+        sizes were rounded separately; default ``scale``.
 
     Returns
     -------
     K_scaled : (3, 3) float64 array
     """
     K = _check_K(K)
-    if not scale > 0:
-        raise HndrError(f"scale: must be positive, got {scale}")
+    sy = scale if scale_rows is None else scale_rows
+    if not (scale > 0 and sy > 0):
+        raise HndrError(f"scale: must be positive, got {scale}, {sy}")
     out = K.copy()
     out[0, 0] *= scale
-    out[1, 1] *= scale
+    out[1, 1] *= sy
     out[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return out
 
 

@@ -117,7 +117,7 @@ def ablation_table(results: dict, name: str) -> list[str]:
     lines = ["| scene | method | variant | query frames | PE MAE | PE MSE | GT MAE mm | "
              "runtime s |", "|---|---|---|---|---|---|---|---|"]
     rows = ablation_rows(results, name)
-    for i, row in enumerate(rows):
+    for _i, row in enumerate(rows):
         rec = row["record"]
         head = f"| {row['bundle']} | {row['method']} | {row['variant']} |"
         if rec.get("status") != OK:

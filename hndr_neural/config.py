@@ -209,7 +209,7 @@ class NeuralConfig:
         d["train"].pop("epochs")  # a resumed run may be extended
         return d
 
-    def validate(self) -> "NeuralConfig":
+    def validate(self) -> NeuralConfig:
         """Check every value; raise :class:`ConfigError` naming the first bad key."""
         m, c, t, r = self.model, self.confidence, self.train, self.runtime
         _int(m.num_freqs, "model.num_freqs", 0, 20)

@@ -27,7 +27,7 @@ import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -263,7 +263,7 @@ class Trainer:
             self._try_resume()
         elif self.checkpoint_path is not None and self.checkpoint_path.exists():
             warnings.warn(f"work_dir: {self.checkpoint_path} exists and will be replaced "
-                          "(pass --resume to continue it)")
+                          "(pass --resume to continue it)", stacklevel=2)
 
     # ------------------------------------------------------------ checkpoints
     @property
@@ -293,7 +293,7 @@ class Trainer:
     def _try_resume(self) -> None:
         path = self.checkpoint_path
         if not path.exists():
-            warnings.warn(f"resume: no checkpoint in {self.work_dir}; starting from scratch")
+            warnings.warn(f"resume: no checkpoint in {self.work_dir}; starting from scratch", stacklevel=2)
             return
         try:
             state = torch.load(path, map_location=self.device, weights_only=True)
@@ -372,7 +372,7 @@ class Trainer:
         return row
 
     def train(self, epochs: int | None = None,
-              on_epoch_end: Callable[["Trainer"], None] | None = None) -> list[dict]:
+              on_epoch_end: Callable[[Trainer], None] | None = None) -> list[dict]:
         """Train until ``epochs`` (default ``cfg.train.epochs``) epochs are complete.
 
         Parameters

@@ -105,14 +105,14 @@ def test_header_round_trip_transposes_column_major_matrices():
 
 def test_swift_style_header_with_spaces_and_exponents():
     text = (
-        "Time:1234.5,EulerAngles:SIMD3<Float>(0.1, -2e-05, 3.0),"
-        "WorldPose:simd_float4x4([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], "
-        "[0.0, 0.0, 1.0, 0.0], [0.5, -0.25, 1.0, 1.0]]),"
-        "Intrinsics:Optional(simd_float3x3([[1574.1, 0.0, 0.0], [0.0, 1574.1, 0.0], "
-        "[962.7, 721.9, 1.0]])),"
-        "WorldToCamera:Optional(simd_float4x4([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], "
-        "[0.0, 0.0, 1.0, 0.0], [0.1, 0.2, 0.3, 1.0]]))<ENDHEADER>"
-    ).encode().ljust(1024, b" ")
+        b"Time:1234.5,EulerAngles:SIMD3<Float>(0.1, -2e-05, 3.0),"
+        b"WorldPose:simd_float4x4([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], "
+        b"[0.0, 0.0, 1.0, 0.0], [0.5, -0.25, 1.0, 1.0]]),"
+        b"Intrinsics:Optional(simd_float3x3([[1574.1, 0.0, 0.0], [0.0, 1574.1, 0.0], "
+        b"[962.7, 721.9, 1.0]])),"
+        b"WorldToCamera:Optional(simd_float4x4([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], "
+        b"[0.0, 0.0, 1.0, 0.0], [0.1, 0.2, 0.3, 1.0]]))<ENDHEADER>"
+    ).ljust(1024, b" ")
     info = ai.parse_header(text, "depth0.bin")
     assert info["timestamp"] == 1234.5
     np.testing.assert_allclose(info["euler_angles"], [0.1, -2e-5, 3.0], rtol=1e-6)

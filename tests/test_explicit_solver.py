@@ -71,8 +71,8 @@ def test_warp_matches_projection_chain_and_its_jacobian(bundle):
         np.testing.assert_allclose(dv, J[..., 1], rtol=1e-4, atol=1e-4)
         # finite differences of the warp itself
         h = 1e-4
-        up, vp, *_ = fg.warp((z.astype(np.float64) + h))
-        um, vm, *_ = fg.warp((z.astype(np.float64) - h))
+        up, vp, *_ = fg.warp(z.astype(np.float64) + h)
+        um, vm, *_ = fg.warp(z.astype(np.float64) - h)
         np.testing.assert_allclose((up - um) / (2 * h), du, rtol=1e-3, atol=1e-3)
 
 

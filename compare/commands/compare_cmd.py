@@ -39,7 +39,7 @@ def run_compare(bundles, out_dir, options: CompareOptions, ablations=(),
             raise HndrError(f"{b}: file not found")
     targets, missing = resolve_methods(options.methods)
     for name, why in missing.items():
-        warnings.warn(f"method '{name}' skipped: {why}")
+        warnings.warn(f"method '{name}' skipped: {why}", stacklevel=2)
     if not targets:
         raise HndrError("methods: none of the requested methods can run here ("
                         + "; ".join(f"{m}: {w}" for m, w in missing.items()) + ")")
@@ -130,7 +130,7 @@ def default_demo_bundle(path, progress: bool = True) -> Path:
     except ImportError:
         from compare.tiny_scene import write_tiny_bundle
 
-        warnings.warn("hndr_classic.synth is not available: using the small analytic scene")
+        warnings.warn("hndr_classic.synth is not available: using the small analytic scene", stacklevel=2)
         return write_tiny_bundle(path, num_frames=16, image_shape=(480, 360),
                                  depth_shape=(256, 192))
     from tqdm.auto import tqdm

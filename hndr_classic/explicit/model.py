@@ -23,7 +23,7 @@ whose pixels share the centre's depth when depth is locally constant over the pa
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -57,7 +57,7 @@ class FrameGeometry:
     k: np.ndarray
 
     @classmethod
-    def from_pose(cls, index: int, K_ref, T_qry_from_ref, K_qry) -> "FrameGeometry":
+    def from_pose(cls, index: int, K_ref, T_qry_from_ref, K_qry) -> FrameGeometry:
         K_ref = np.asarray(K_ref, np.float64)
         K_qry = np.asarray(K_qry, np.float64)
         T = np.asarray(T_qry_from_ref, np.float64)

@@ -50,7 +50,7 @@ Functions built here (all cached; each returns a :class:`casadi.Function`)
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -130,7 +130,7 @@ def _syms():
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def unproject_function() -> ca.Function:
     """``unproject(pixel (2,1), depth (1,1), k (4,1)) -> point (3,1)``."""
     pixel, depth, k = _syms()
@@ -140,7 +140,7 @@ def unproject_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def unproject_jacobian_function() -> ca.Function:
     """``(pixel, depth, k) -> d_point_d_depth (3,1)``, the ray with unit z."""
     pixel, depth, k = _syms()
@@ -151,7 +151,7 @@ def unproject_jacobian_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def transform_function() -> ca.Function:
     """``transform(T (4,4), point (3,1)) -> point (3,1)``."""
     T = ca.SX.sym("T", 4, 4)
@@ -159,7 +159,7 @@ def transform_function() -> ca.Function:
     return ca.Function("transform", [T, p], [transform_expr(T, p)], ["T", "point"], ["point_b"])
 
 
-@lru_cache(maxsize=None)
+@cache
 def transform_jacobian_function() -> ca.Function:
     """``(T (4,4), point (3,1)) -> d_point_b_d_point (3,3)`` (equals ``R``)."""
     T = ca.SX.sym("T", 4, 4)
@@ -170,7 +170,7 @@ def transform_jacobian_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def small_angle_transform_function() -> ca.Function:
     """``(r (3,1), t (3,1), point (3,1)) -> (I + [r]_x) point + t (3,1)``."""
     r = ca.SX.sym("r", 3)
@@ -182,7 +182,7 @@ def small_angle_transform_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def project_function() -> ca.Function:
     """``project(point (3,1), k (4,1)) -> pixel (2,1)``."""
     p = ca.SX.sym("point", 3)
@@ -190,7 +190,7 @@ def project_function() -> ca.Function:
     return ca.Function("project", [p, k], [project_expr(p, k)], ["point", "k"], ["pixel"])
 
 
-@lru_cache(maxsize=None)
+@cache
 def project_jacobian_function() -> ca.Function:
     """``(point (3,1), k (4,1)) -> d_pixel_d_point (2,3)``."""
     p = ca.SX.sym("point", 3)
@@ -201,7 +201,7 @@ def project_jacobian_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def reproject_function() -> ca.Function:
     """``reproject(pixel_ref (2,1), depth_ref (1,1), k_ref (4,1), T (4,4), k_qry (4,1))
     -> (pixel_qry (2,1), depth_qry (1,1))`` with ``T = T_qry_from_ref``."""
@@ -217,7 +217,7 @@ def reproject_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def reproject_jacobians_function() -> ca.Function:
     """Reprojection and its Jacobians wrt the reference depth and a left pose
     perturbation ``xi`` (see the module docstring), evaluated at ``xi = 0``.
@@ -243,7 +243,7 @@ def reproject_jacobians_function() -> ca.Function:
     )
 
 
-@lru_cache(maxsize=None)
+@cache
 def reproject_small_angle_function() -> ca.Function:
     """Reprojection with the paper's small-angle pose ``(r, t)`` as the relative
     pose, with Jacobians wrt depth and wrt ``(r, t)`` (ordered as

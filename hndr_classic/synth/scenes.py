@@ -9,7 +9,7 @@ and shifted by the margin onto the scene grid.
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np

@@ -13,7 +13,7 @@ sub-pixel parallax needs.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -36,7 +36,7 @@ RADIANCE_OFFSET = 12.0
 RADIANCE_GAIN = 0.88
 
 
-@lru_cache(maxsize=None)
+@cache
 def photo(name: str) -> np.ndarray:
     """A scikit-image photo as float32 RGB in 0..255.
 

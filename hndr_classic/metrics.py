@@ -66,7 +66,8 @@ def depth_metrics(
     Returns
     -------
     metrics : dict
-        ``gt_mae_mm``, ``gt_rmse_mm``, ``gt_median_mm``, ``gt_absrel``,
+        ``gt_mae_mm``, ``gt_bias_mm`` (mean signed error, estimate minus truth: what
+        a pose-scale error produces), ``gt_rmse_mm``, ``gt_median_mm``, ``gt_absrel``,
         ``gt_within_1mm``, ``gt_within_2mm``, ``gt_within_5mm`` (fractions in
         [0, 1]) and ``gt_pixels`` (count).
     """
@@ -84,6 +85,7 @@ def depth_metrics(
     ae = np.abs(err) * 1000.0
     return {
         "gt_mae_mm": float(ae.mean()),
+        "gt_bias_mm": float(err.mean() * 1000.0),
         "gt_rmse_mm": float(np.sqrt(np.mean(ae**2))),
         "gt_median_mm": float(np.median(ae)),
         "gt_absrel": float(np.mean(np.abs(err) / gt[mask])),

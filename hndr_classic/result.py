@@ -72,6 +72,11 @@ class DepthResult:
         JSON-serialisable config actually used.
     extras : dict
         Optional additional per-pixel maps (name -> (H, W) array) or scalars.
+    T_qry_from_ref : (N, 4, 4) float64 array or None
+        Relative poses used for the result (OpenCV camera axes; maps a point in
+        frame 0's camera frame into frame ``i``'s; entry 0 the identity): refined
+        where the method refined them, the stored ones otherwise. ``None`` lets
+        the caller fill in the bundle's stored poses.
     """
 
     depth: np.ndarray
@@ -80,6 +85,7 @@ class DepthResult:
     runtime_s: float
     config: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
+    T_qry_from_ref: np.ndarray | None = None
 
     def __post_init__(self):
         self.depth = np.asarray(self.depth, dtype=np.float32)
@@ -90,6 +96,38 @@ class DepthResult:
             raise HndrError(
                 f"confidence: shape {self.confidence.shape} != depth shape {self.depth.shape}"
             )
+        if self.T_qry_from_ref is None and isinstance(self.extras.get("T_qry_from_ref"),
+                                                      np.ndarray):
+            self.T_qry_from_ref = self.extras.pop("T_qry_from_ref")
+        if self.T_qry_from_ref is not None:
+            self.T_qry_from_ref = check_relative_poses(self.T_qry_from_ref)
+
+
+def check_relative_poses(T_qry_from_ref) -> np.ndarray:
+    """Validate ``T_qry_from_ref``: finite float (N, 4, 4), rigid, entry 0 the identity.
+
+    Returns
+    -------
+    T_qry_from_ref : (N, 4, 4) float64 array
+
+    Raises
+    ------
+    HndrError
+        Naming the key and the problem.
+    """
+    T = np.asarray(T_qry_from_ref)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1 or T.dtype.kind != "f":
+        raise HndrError(f"T_qry_from_ref: expected a float (N, 4, 4) array, got {T.dtype} {T.shape}")
+    T = T.astype(np.float64)
+    if not np.isfinite(T).all():
+        raise HndrError("T_qry_from_ref: contains NaN or inf")
+    R = T[:, :3, :3]
+    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+    if ortho > 1e-4 or np.abs(T[:, 3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise HndrError(f"T_qry_from_ref: not rigid transforms (orthonormality error {ortho:.2g})")
+    if np.abs(T[0] - np.eye(4)).max() > 1e-6:
+        raise HndrError("T_qry_from_ref: entry 0 (the reference) must be the identity")
+    return T
 
 
 def save_result(path, result: DepthResult) -> None:
@@ -101,7 +139,25 @@ def save_result(path, result: DepthResult) -> None:
         method=np.array(result.method),
         runtime_s=np.array(float(result.runtime_s)),
         config=np.array(json.dumps(result.config, default=str)),
+        **({} if result.T_qry_from_ref is None
+           else {"T_qry_from_ref": np.asarray(result.T_qry_from_ref, np.float64)}),
     )
+
+
+def load_result_poses(path) -> np.ndarray | None:
+    """``T_qry_from_ref`` of a ``refine`` output ``.npz`` (``None`` if it has none).
+
+    Returns
+    -------
+    T_qry_from_ref : (N, 4, 4) float64 array or None
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        return None
+    with NpzReader(path) as r:
+        if "T_qry_from_ref" not in r:
+            return None
+        return check_relative_poses(r.array("T_qry_from_ref"))
 
 
 def load_depth_file(path) -> np.ndarray:

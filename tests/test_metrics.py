@@ -39,6 +39,7 @@ def test_depth_metrics_hand_computed():
     m = depth_metrics(est, gt)
     assert m["gt_pixels"] == n == 64
     assert m["gt_mae_mm"] == pytest.approx(errs_mm.mean())
+    assert m["gt_bias_mm"] == pytest.approx(np.mean(signs * errs_mm))
     assert m["gt_rmse_mm"] == pytest.approx(np.sqrt(np.mean(errs_mm**2)))
     assert m["gt_median_mm"] == pytest.approx(np.median(errs_mm))
     assert m["gt_absrel"] == pytest.approx(np.mean(errs_mm / 1000 / 0.5))

@@ -77,8 +77,14 @@ def test_bundle_loads_with_expected_layout(bundles, scene):
     np.testing.assert_allclose(b.K[0], K_expected, atol=1e-4)
     assert np.all(b.depths > 0) and b.confs.dtype == np.uint8
     assert set(np.unique(b.confs)) <= {1, 2}
-    # Without pose noise the stored poses are the true ones.
-    np.testing.assert_allclose(b.T_cam_from_world, b.gt_T_cam_from_world, atol=1e-6)
+    # Stored poses carry the default (realistic) tracking error: close to the
+    # truth, never equal to it.
+    from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
+
+    err = relative_pose_errors(relative_poses(b.T_cam_from_world),
+                               relative_poses(b.gt_T_cam_from_world))
+    assert 0.005 < err["translation_rms_mm"] < 1.0
+    assert 1e-4 < err["rotation_rms_deg"] < 0.05
     # The world frame is not the reference camera.
     T0 = b.T_cam_from_world[0]
     assert rotation_angle_deg(T0[:3, :3]) > 10.0 or np.linalg.norm(T0[:3, 3]) > 0.1

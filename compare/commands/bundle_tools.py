@@ -13,7 +13,8 @@ from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
 from hndr_classic.metrics import depth_metrics
 from hndr_classic.photometric import photometric_error, resize_depth
-from hndr_classic.result import RefineRequest, load_depth_file, save_result
+from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
+from hndr_classic.result import RefineRequest, load_depth_file, load_result_poses, save_result
 
 
 def inspect_bundle(bundle) -> dict:
@@ -78,11 +79,38 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     return out
 
 
+def evaluate_poses(bundle, T_qry_from_ref=None) -> dict:
+    """Relative-pose errors of the stored (and, if given, refined) poses.
+
+    Empty unless the bundle has ``gt_world_to_camera``. Keys
+    ``pose_{stored,refined}_{translation_rms_mm,rotation_rms_deg,baseline_scale_pct}``
+    (see :func:`hndr_classic.pose_metrics.relative_pose_errors`).
+    """
+    if bundle.gt_T_cam_from_world is None or bundle.num_frames < 2:
+        return {}
+    T_true = relative_poses(bundle.gt_T_cam_from_world)
+    poses = {"stored": relative_poses(bundle.T_cam_from_world)}
+    if T_qry_from_ref is not None:
+        if T_qry_from_ref.shape[0] != bundle.num_frames:
+            from hndr_classic.errors import HndrError
+
+            raise HndrError(f"T_qry_from_ref: {T_qry_from_ref.shape[0]} poses for a bundle of "
+                            f"{bundle.num_frames} frames")
+        poses["refined"] = T_qry_from_ref
+    out = {}
+    for name, T in poses.items():
+        err = relative_pose_errors(T, T_true)
+        for key in ("translation_rms_mm", "rotation_rms_deg", "baseline_scale_pct"):
+            out[f"pose_{name}_{key}"] = err[key]
+    return out
+
+
 def _cmd_evaluate(args) -> int:
     bundle = load_bundle(args.bundle)
     depth = load_depth_file(args.depth)
     frames = parse_frame_spec(args.frames, bundle.num_frames)
     result = evaluate_depth(bundle, depth, frames=frames, progress=not args.json)
+    result.update(evaluate_poses(bundle, load_result_poses(args.depth)))
     if args.json:
         print(json.dumps(result))
     else:
@@ -109,6 +137,8 @@ def _cmd_refine(args) -> int:
         progress=not args.quiet,
     )
     result = run(bundle, request)
+    if result.T_qry_from_ref is None:
+        result.T_qry_from_ref = relative_poses(bundle.T_cam_from_world)
     save_result(args.out, result)
     if args.save_png:
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],

@@ -38,9 +38,9 @@ from hndr_classic.synth.config import FPS, SynthConfig
 from hndr_classic.synth.lidar import bias_field, simulate_lidar
 from hndr_classic.synth.render import View, render_image
 from hndr_classic.synth.scenes import get_scene
+from hndr_classic.synth.tracking import apply_tracking_error
 from hndr_classic.synth.shake import (
     euler_from_world_pose,
-    perturb_poses,
     poses_from_shake,
     random_rigid,
     shake_steps,
@@ -51,6 +51,7 @@ from hndr_classic.synth.shake import (
 # Stream identifiers of the random generators (never reorder: bundles would change).
 _STREAM_WORLD, _STREAM_SHAKE, _STREAM_POSE_NOISE = 1, 2, 3
 _STREAM_LIDAR_BIAS, _STREAM_IMAGE_NOISE, _STREAM_LIDAR_NOISE = 4, 5, 6
+_STREAM_POSE_SCALE, _STREAM_POSE_DRIFT = 7, 8
 
 
 def _rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
@@ -73,7 +74,8 @@ class BundlePlan:
         True OpenCV ``T_cam_from_world`` (float32-representable: exactly what
         ``gt_world_to_camera`` stores).
     T_stored : (N, 4, 4) float64 array
-        Poses written to ``info_i`` (true poses plus optional pose noise).
+        Poses written to ``info_i``: the true poses under the config's tracking
+        error (:mod:`hndr_classic.synth.tracking`).
     T_scene_from_world : (4, 4) float64 array
     """
 
@@ -119,11 +121,9 @@ def plan_bundle(config: SynthConfig) -> BundlePlan:
     centres, rotvecs = simulate_shake(config.num_frames, _rng(config.seed, _STREAM_SHAKE),
                                       step_m, step_rad)
     T_true = _float32_exact(poses_from_shake(T_ref_from_world, centres, rotvecs))
-    if config.pose_noise_mm > 0 or config.pose_noise_deg > 0:
-        T_stored = perturb_poses(T_true, _rng(config.seed, _STREAM_POSE_NOISE),
-                                 config.pose_noise_mm, config.pose_noise_deg)
-    else:
-        T_stored = T_true.copy()
+    T_stored = apply_tracking_error(
+        T_true, config.tracking, _rng(config.seed, _STREAM_POSE_SCALE),
+        _rng(config.seed, _STREAM_POSE_DRIFT), _rng(config.seed, _STREAM_POSE_NOISE))
     return BundlePlan(config, (H, W), K_land, K, T_true, T_stored, T_scene_from_world)
 
 

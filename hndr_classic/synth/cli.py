@@ -40,14 +40,36 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--scale", type=int, default=1,
                    help="image down-scaling k in 1, 2, 4 (image 1920/k x 1440/k)")
-    p.add_argument("--pose-noise-mm", type=float, default=0.0,
-                   help="per-axis std of translation noise on the stored poses (mm)")
-    p.add_argument("--pose-noise-deg", type=float, default=0.0,
-                   help="per-axis std of rotation noise on the stored poses (degrees)")
+    d = _defaults()
+    g = p.add_argument_group(
+        "tracking error of the stored poses",
+        "realistic by default (docs/synthetic-bundles.md); --exact-poses stores the true poses")
+    g.add_argument("--exact-poses", action="store_true",
+                   help="store the true poses (no tracking error: the special case)")
+    g.add_argument("--pose-noise-mm", type=float, default=d.pose_noise_mm,
+                   help="per-axis translation noise of every stored pose, frame 0 included "
+                        "(mm, default %(default)s)")
+    g.add_argument("--pose-noise-deg", type=float, default=d.pose_noise_deg,
+                   help="per-axis rotation noise of every stored pose (degrees, default %(default)s)")
+    g.add_argument("--pose-scale-pct", type=float, default=d.pose_scale_pct,
+                   help="std of the path-scale error, one draw per bundle (%%, default %(default)s)")
+    g.add_argument("--pose-drift-mm", type=float, default=d.pose_drift_mm,
+                   help="per-axis position drift after 2 s (mm, default %(default)s)")
+    g.add_argument("--pose-drift-deg", type=float, default=d.pose_drift_deg,
+                   help="per-axis orientation drift after 2 s (degrees, default %(default)s)")
     p.add_argument("--out", required=True, help="output .npz path")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
+
+
+def _defaults():
+    from hndr_classic.synth.tracking import TrackingError
+
+    t = TrackingError()
+    return argparse.Namespace(pose_noise_mm=t.noise_mm, pose_noise_deg=t.noise_deg,
+                              pose_scale_pct=t.scale_pct, pose_drift_mm=t.drift_mm,
+                              pose_drift_deg=t.drift_deg)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from hndr_classic.bundle.reader import load_bundle
+    from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
     from hndr_classic.synth.bundle import render_bundle
     from hndr_classic.synth.config import SynthConfig
     from hndr_classic.synth.shake import max_baseline_m
@@ -77,7 +100,12 @@ def run(args: argparse.Namespace) -> int:
         scale=args.scale,
         pose_noise_mm=args.pose_noise_mm,
         pose_noise_deg=args.pose_noise_deg,
+        pose_scale_pct=args.pose_scale_pct,
+        pose_drift_mm=args.pose_drift_mm,
+        pose_drift_deg=args.pose_drift_deg,
     )
+    if args.exact_poses:
+        config = config.with_exact_poses()
     if not str(args.out).endswith(".npz"):
         raise HndrError(f"--out: expected a .npz path, got {args.out!r}")
     start = time.perf_counter()
@@ -94,6 +122,14 @@ def run(args: argparse.Namespace) -> int:
             f"{config.scene}: {b.num_frames} frames {H}x{W}, max baseline {base_mm:.2f} mm, "
             f"depth {np.nanmin(gt):.3f}-{np.nanmax(gt):.3f} m, rendered in {elapsed:.1f} s"
         )
+        if not config.tracking.is_exact:
+            err = relative_pose_errors(relative_poses(b.T_cam_from_world),
+                                       relative_poses(b.gt_T_cam_from_world))
+            print(f"stored poses: relative translation error {err['translation_rms_mm']:.3f} mm "
+                  f"RMS, rotation {err['rotation_rms_deg']:.4f} deg RMS, baseline scale "
+                  f"{err['baseline_scale_pct']:+.2f} %")
+        else:
+            print("stored poses: exact (--exact-poses)")
     return 0
 
 

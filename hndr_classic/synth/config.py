@@ -8,9 +8,10 @@ always renders the same bytes.
 from __future__ import annotations
 
 import numbers
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 from hndr_classic.errors import ConfigError
+from hndr_classic.synth.tracking import TrackingError
 
 #: Frame rate of the capture app; frame ``i`` is taken at ``i / FPS`` seconds.
 FPS = 60.0
@@ -36,11 +37,17 @@ class SynthConfig:
         Image down-scaling factor k in (1, 2, 4): images are 1920/k x 1440/k and the
         intrinsics are scaled with area alignment. Phone depth stays 256 x 192.
     pose_noise_mm : float
-        Per-axis standard deviation (mm) of the translation noise added to every
-        *stored* pose (frame 0 included). Rendering always uses the true poses.
+        Tracking error of the *stored* poses (rendering always uses the true poses),
+        :class:`~hndr_classic.synth.tracking.TrackingError`: per-axis translation
+        noise of every stored pose, frame 0 included (mm).
     pose_noise_deg : float
-        Per-axis standard deviation (degrees) of the rotation-vector noise added to
-        every stored pose.
+        Per-axis rotation noise of every stored pose (degrees).
+    pose_scale_pct : float
+        Standard deviation of the path-scale error (percent, one draw per bundle).
+    pose_drift_mm : float
+        Per-axis position drift (random walk) after 2 s (mm).
+    pose_drift_deg : float
+        Per-axis orientation drift after 2 s (degrees).
     shake_baseline_mm : float
         Median, over seeds, of the maximum baseline of a 120-frame (2 s) bundle. The
         Brownian step size is derived from it, so a shorter bundle has a smaller
@@ -61,8 +68,11 @@ class SynthConfig:
     num_frames: int = 120
     seed: int = 0
     scale: int = 1
-    pose_noise_mm: float = 0.0
-    pose_noise_deg: float = 0.0
+    pose_noise_mm: float = 0.05
+    pose_noise_deg: float = 0.003
+    pose_scale_pct: float = 1.5
+    pose_drift_mm: float = 0.1
+    pose_drift_deg: float = 0.005
     shake_baseline_mm: float = 6.0
     tremor_deg: float = 0.3
     image_noise_dn: float = 1.5
@@ -91,7 +101,8 @@ class SynthConfig:
         for name in ("scale", "num_frames", "seed"):
             object.__setattr__(self, name, int(getattr(self, name)))
         for name in (
-            "pose_noise_mm", "pose_noise_deg", "shake_baseline_mm", "tremor_deg",
+            "pose_noise_mm", "pose_noise_deg", "pose_scale_pct", "pose_drift_mm",
+            "pose_drift_deg", "shake_baseline_mm", "tremor_deg",
             "image_noise_dn", "lidar_blur_px", "lidar_noise_mm", "lidar_bias_mm",
         ):
             value = getattr(self, name)
@@ -101,6 +112,19 @@ class SynthConfig:
                 ok = False
             if not ok:
                 raise ConfigError(f"{name}: must be a finite number >= 0, got {value!r}")
+
+        _ = self.tracking  # validates the tracking-error fields
+
+    @property
+    def tracking(self) -> TrackingError:
+        """The stored-pose error model of this bundle."""
+        return TrackingError(self.pose_noise_mm, self.pose_noise_deg, self.pose_scale_pct,
+                             self.pose_drift_mm, self.pose_drift_deg)
+
+    def with_exact_poses(self) -> SynthConfig:
+        """The same bundle with stored poses equal to the true ones (special case)."""
+        return replace(self, pose_noise_mm=0.0, pose_noise_deg=0.0, pose_scale_pct=0.0,
+                       pose_drift_mm=0.0, pose_drift_deg=0.0)
 
     @property
     def image_shape(self) -> tuple[int, int]:

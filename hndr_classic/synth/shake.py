@@ -123,31 +123,6 @@ def random_rigid(rng: np.random.Generator, max_angle_rad: float, max_translation
     return T
 
 
-def perturb_poses(T_cam_from_world: np.ndarray, rng: np.random.Generator, sigma_mm: float,
-                  sigma_deg: float) -> np.ndarray:
-    """Add pose noise in each camera's own frame (what a tracker error looks like).
-
-    ``T_noisy = [so3_exp(dr) | dt] @ T`` with per-axis ``dr ~ N(0, sigma_deg)``
-    and ``dt ~ N(0, sigma_mm)``, independently per frame, frame 0 included.
-
-    Parameters
-    ----------
-    T_cam_from_world : (N, 4, 4) array
-    rng : numpy Generator
-    sigma_mm, sigma_deg : float
-
-    Returns
-    -------
-    T_noisy : (N, 4, 4) float64 array
-    """
-    n = len(T_cam_from_world)
-    draws = rng.standard_normal((n, 6))
-    dT = np.tile(np.eye(4), (n, 1, 1))
-    dT[:, :3, :3] = so3_exp(draws[:, 3:] * np.radians(sigma_deg))
-    dT[:, :3, 3] = draws[:, :3] * sigma_mm * 1e-3
-    return dT @ np.asarray(T_cam_from_world, dtype=np.float64)
-
-
 def max_baseline_m(T_cam_from_world: np.ndarray) -> float:
     """Largest distance of a camera centre from frame 0's (metres)."""
     c = invert_rigid(T_cam_from_world)[:, :3, 3]

@@ -34,7 +34,10 @@ def relative_poses(T_cam_from_world: np.ndarray, ref: int = 0) -> np.ndarray:
         Entry ``ref`` the identity.
     """
     T = np.asarray(T_cam_from_world, dtype=np.float64)
-    return T @ invert_rigid(T[ref])
+    rel = T @ invert_rigid(T[ref])
+    # exact, not the ~1e-8 residual of float32-stored rotations' orthonormality
+    rel[ref] = np.eye(4)
+    return rel
 
 
 def _rotation_error_rad(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:

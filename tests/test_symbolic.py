@@ -186,3 +186,21 @@ def test_gauss_newton_on_pose_perturbation_recovers_truth():
         delta = -np.linalg.lstsq(J, r, rcond=None)[0]
         T_est = rigid(so3_exp(delta[:3]), delta[3:]) @ T_est
     assert np.allclose(T_est, T_true, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_project_jacobian_pose_matches_casadi_and_finite_differences(seed):
+    T, pix, z, _, _ = _case(seed)
+    f = S.reproject_jacobians_function()
+    p_q = P.transform_points(T, P.unproject(pix, z, K))
+    J = P.project_jacobian_pose(p_q, K_Q)
+    assert J.shape == (len(z), 2, 6)
+    for n in range(len(z)):
+        _, _, jx = (_np(o) for o in f(pix[n], z[n], k, T, k_q))
+        assert np.allclose(J[n], jx, rtol=1e-10, atol=1e-9)
+
+        def perturbed(xi, n=n):
+            Tp = rigid(so3_exp(xi[:3]), xi[3:]) @ T
+            return P.reproject(pix[n], np.array(z[n]), K, Tp, K_Q)[0]
+
+        assert np.allclose(J[n], _fd(perturbed, np.zeros(6), 1e-7), rtol=1e-5, atol=1e-3)

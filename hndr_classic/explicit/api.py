@@ -1,17 +1,27 @@
 """``refine_classic``: the explicit solver under the common method contract.
 
-Pipeline (docs/explicit-solver.md): load the config, compute ``Z_avg``, build grey
-image pyramids of every selected frame (streamed from the bundle one frame at a
-time, kept as uint16 R+G+B sums at full resolution), run the plane sweep near depth
-edges on the finest level at most ``search_max_width`` wide (giving the search-
-corrected baseline ``Z_s``), then Levenberg-Marquardt with IRLS coarse to fine over
-all levels, offsets relative to ``Z_s``, carrying ``z`` and ``c`` up the pyramid.
+Pipeline (docs/explicit-solver.md), one named stage each:
+
+1. :func:`_plan`: config, query frames, pyramid shapes, per-level frame subsets;
+2. :func:`_load`: ``Z_avg`` and grey image pyramids of every selected frame
+   (streamed from the bundle one frame at a time, uint16 R+G+B sums at full
+   resolution);
+3. :func:`_search`: the plane sweep near depth edges on the finest level at most
+   ``search_max_width`` wide, giving the search-corrected baseline ``Z_s``;
+4. :func:`_level_loop`: Levenberg-Marquardt with IRLS coarse to fine over all
+   levels (offsets relative to ``Z_s``, ``z`` and ``c`` carried up the pyramid),
+   with a pose step and the scale gauge (:func:`_pose_round`) after the depth
+   iterations of each level of at most ``pose_max_level_pixels``, then a few
+   depth iterations under the new poses (the depth comes first: a pose step
+   against the blurred, biased LiDAR depth would fit the poses to its errors);
+5. :func:`_output`: the :class:`DepthResult` with ``T_qry_from_ref``.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -19,7 +29,8 @@ import numpy as np
 from hndr_classic.bundle.reader import Bundle
 from hndr_classic.errors import HndrError
 from hndr_classic.explicit.config import ClassicConfig, load_config
-from hndr_classic.explicit.model import FrameGeometry, LevelProblem
+from hndr_classic.explicit import poses as pose_step
+from hndr_classic.explicit.model import LevelProblem
 from hndr_classic.explicit.solver import (
     LevelLog,
     LevelState,
@@ -116,15 +127,16 @@ def _resize_depth(z: np.ndarray, shape) -> np.ndarray:
                       interpolation=interp).astype(np.float64)
 
 
-def _level_problem(cfg: ClassicConfig, cache, geoms, lv: int, s, z_lidar,
+def _level_problem(cfg: ClassicConfig, cache, poses, lv: int, s, z_lidar, qry,
                    patch_size: int | None = None) -> LevelProblem:
-    """The :class:`LevelProblem` of pyramid level ``lv`` (shape ``s``)."""
+    """The :class:`LevelProblem` of pyramid level ``lv`` (shape ``s``), its frames
+    at the current poses of ``poses`` (a :class:`~.poses.PoseSet`), in ``qry`` order."""
     area = (FULL_WIDTH / s[1]) ** 2  # level pixel area in full-resolution pixels
     mask = np.zeros(s, bool)
     b = max(cfg.border_px, 1)
     mask[b:-b, b:-b] = True
     return LevelProblem(
-        I_ref=cache.get(0, lv), z_lidar=z_lidar, frames=geoms[lv],
+        I_ref=cache.get(0, lv), z_lidar=z_lidar, frames=poses.geometries(qry, lv),
         get_image=(lambda i, lv=lv: cache.get(i, lv)),
         patch_size=cfg.patch_size if patch_size is None else patch_size,
         patch_sigma=cfg.patch_sigma if patch_size is None else None, area=area,
@@ -133,8 +145,319 @@ def _level_problem(cfg: ClassicConfig, cache, geoms, lv: int, s, z_lidar,
     )
 
 
+@dataclass
+class _Plan:
+    """What a run will do (stage 1)."""
+
+    cfg: ClassicConfig
+    qry: list
+    shapes: list
+    iters: list
+    level_idx: dict
+    search_idx: list
+    zavg_frames: list | None
+
+
+@dataclass
+class _Run:
+    """Everything the later stages share."""
+
+    plan: _Plan
+    bundle: Bundle
+    zlow: np.ndarray
+    cache: FrameCache
+    poses: pose_step.PoseSet
+    bar: object
+    timings: dict = field(default_factory=dict)
+    pose_log: list = field(default_factory=list)
+
+    @property
+    def cfg(self) -> ClassicConfig:
+        return self.plan.cfg
+
+    def z_lidar(self, lv: int) -> np.ndarray:
+        s = self.plan.shapes[lv]
+        if self.cfg.lidar_init == "constant_1m":
+            return np.ones(s)
+        return upsample_depth(self.zlow, s).astype(np.float64)
+
+    def problem(self, lv: int, z_lidar, patch_size: int | None = None) -> LevelProblem:
+        return _level_problem(self.cfg, self.cache, self.poses, lv, self.plan.shapes[lv],
+                              z_lidar, self.plan.qry, patch_size)
+
+    def pose_level(self, lv: int) -> bool:
+        return self.cfg.refine_poses and lv == _pose_level(self.plan.shapes, self.cfg)
+
+
+def _pose_level(shapes, cfg: ClassicConfig) -> int:
+    """The finest pyramid level of at most ``pose_max_level_pixels`` (the coarsest
+    if none is that small): registration bias is a fraction of a pixel at every
+    level, so the finest affordable level gives the smallest pose error."""
+    ok = [lv for lv, s in enumerate(shapes) if s[0] * s[1] <= cfg.pose_max_level_pixels]
+    return ok[0] if ok else len(shapes) - 1
+
+
+def _plan(bundle: Bundle, request: RefineRequest) -> _Plan:
+    cfg = load_config(request.config_path, request.overrides)
+    if request.preset not in (None, "default"):
+        raise HndrError(f"preset: method 'classic' has no preset {request.preset!r} "
+                        "(use --config FILE)")
+    if not bundle.has_images:
+        raise HndrError(f"{bundle.path.name}: pose-only bundle has no images")
+    qry = select_frames(bundle, request.frames)
+    if cfg.max_frames_per_pass is not None and len(qry) > cfg.max_frames_per_pass:
+        pick = np.linspace(0, len(qry) - 1, cfg.max_frames_per_pass).round().astype(int)
+        qry = [qry[k] for k in sorted(set(pick.tolist()))]
+    from hndr_classic.bundle.reader import require_parallax
+
+    require_parallax(bundle, [0] + qry)
+    shapes = level_shapes(bundle.image_shape, cfg)
+    n_q = len(qry)
+    # query frames of each level's Gauss-Newton passes: all, except on levels
+    # larger than fine_level_pixels (full resolution), where a pass over 120
+    # frames costs ~45 s on this machine: the fine_max_frames largest baselines
+    base_m = bundle.baselines_m()
+    order = sorted(range(n_q), key=lambda k: (-base_m[qry[k]], qry[k]))
+    level_idx = {}
+    for lv, s in enumerate(shapes):
+        big = s[0] * s[1] > cfg.fine_level_pixels
+        if big and cfg.fine_max_frames is not None and n_q > cfg.fine_max_frames:
+            level_idx[lv] = sorted(order[: cfg.fine_max_frames])
+        else:
+            level_idx[lv] = list(range(n_q))
+    zavg_frames = None if request.frames is None else sorted(set(request.frames) | {0})
+    # search frames: largest baselines first (deterministic)
+    search_idx = sorted(order[: min(cfg.search_frames, n_q)])
+    return _Plan(cfg, qry, shapes, _iterations(cfg, len(shapes)), level_idx, search_idx,
+                 zavg_frames)
+
+
+def _total_work(plan: _Plan) -> int:
+    """Frame visits of the whole run, for the progress bar."""
+    cfg, n_levels = plan.cfg, len(plan.shapes)
+    total = len(plan.qry)
+    for it, lv in zip(plan.iters, reversed(range(n_levels))):
+        total += (it + 1) * len(plan.level_idx[lv])
+        if cfg.refine_poses and lv == _pose_level(plan.shapes, cfg):
+            total += cfg.pose_rounds * (cfg.pose_iterations + 1 + cfg.pose_refit_iterations
+                                        + 1) * len(plan.level_idx[lv])
+    if cfg.search and cfg.use_offsets:
+        total += (cfg.search_candidates + 1) * min(cfg.search_frames, len(plan.qry))
+    return total
+
+
+def _load(bundle: Bundle, plan: _Plan, request: RefineRequest) -> _Run:
+    from tqdm.auto import tqdm
+
+    cfg = plan.cfg
+    t0 = time.perf_counter()
+    zlow, _ = z_avg_lowres(bundle, plan.zavg_frames)
+    t_zavg = time.perf_counter() - t0
+    bar = tqdm(total=_total_work(plan), desc="classic", unit="frame", file=sys.stderr,
+               dynamic_ncols=True, leave=False, disable=not request.progress)
+    bar.set_postfix_str("loading frames")
+    t0 = time.perf_counter()
+    cache = FrameCache(bundle, [0] + plan.qry, plan.shapes, bar=None)
+    bar.update(len(plan.qry))
+    t_load = time.perf_counter() - t0
+    shape = bundle.image_shape
+    K_ref = [level_intrinsics(bundle.K[0], shape, s) for s in plan.shapes]
+    K_qry = {i: [level_intrinsics(bundle.K[i], shape, s) for s in plan.shapes]
+             for i in plan.qry}
+    base_m = bundle.baselines_m()
+    poses = pose_step.make_pose_set(
+        {i: bundle.T_qry_from_ref(i) for i in plan.qry}, {i: float(base_m[i]) for i in plan.qry},
+        K_ref, K_qry, cfg.pose_sigma_rot_deg, cfg.pose_sigma_abs_mm, cfg.pose_sigma_rel,
+        cfg.pose_robust_k)
+    run = _Run(plan, bundle, zlow, cache, poses, bar)
+    run.timings.update(zavg_seconds=t_zavg, load_seconds=t_load, pose_seconds=0.0)
+    return run
+
+
+def _pose_problem(problem: LevelProblem, blur_px: float) -> LevelProblem:
+    """The level problem the pose step uses: both images Gaussian-blurred.
+
+    Registration by bilinear interpolation is biased toward integer-pixel shifts
+    ("pixel locking") on images with content near the sampling limit; measured on
+    a point-sampled synthetic relief at 480x360 with the true depth, the pose
+    step drifted 0.051 mm RMS from the true poses unblurred and 0.019 mm with a
+    1 px blur. Band-limiting both images removes most of that bias and costs
+    little precision at the pose step's scale.
+    """
+    import dataclasses
+
+    if blur_px <= 0:
+        return problem
+
+    def blur(im):
+        return cv2.GaussianBlur(im, (0, 0), blur_px, borderType=cv2.BORDER_REFLECT)
+
+    get = problem.get_image
+    return dataclasses.replace(problem, I_ref=blur(problem.I_ref),
+                               get_image=lambda i: blur(get(i)), s2=None)
+
+
+def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray,
+                weight: np.ndarray | None, indices) -> float:
+    """Pose step of every frame of a level at depth ``z``, then the scale gauge.
+
+    Updates ``problem.frames`` to the new poses and returns the gauge factor ``g``
+    by which the caller divides its depth.
+    """
+    cfg = run.cfg
+    t0 = time.perf_counter()
+    pp = _pose_problem(problem, cfg.pose_blur_px)
+    pp.calibrate_scale(z, [problem.frames[k] for k in indices])
+    var = pose_step.residual_variance(pp)
+    run.bar.set_postfix_str(f"level {lv} poses")
+    for k in indices:
+        i = run.plan.qry[k]
+        pose_step.refine_frame_pose(pp, run.poses, i, lv, z, var, cfg.pose_iterations,
+                                    cfg.max_step_px)
+        pp._rays.clear()
+        run.bar.update(cfg.pose_iterations + 1)
+    w = np.ones_like(z) if weight is None else weight
+    g = pose_step.fix_scale(run.poses, z, problem.z_lidar, w, cfg.lidar_scale_sigma,
+                            cfg.pose_sigma_rel)
+    problem.frames = run.poses.geometries(run.plan.qry, lv)
+    problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
+    run.pose_log.append({"level": lv, "shape": list(problem.shape), "scale": g,
+                         "seconds": time.perf_counter() - t0})
+    run.timings["pose_seconds"] += time.perf_counter() - t0
+    return g
+
+
+def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
+    """The plane sweep (stage 3): ``(Z_s, its level, accepted fraction)``."""
+    cfg, plan = run.cfg, run.plan
+    if not (cfg.search and cfg.use_offsets):
+        return None, None, 0.0
+    # the search runs first, on the finest level at most search_max_width wide:
+    # the parallax of a depth edge is largest there, and the coarse levels
+    # then start from a baseline whose edges are already sharp
+    t0 = time.perf_counter()
+    fits = [lv for lv, s in enumerate(plan.shapes) if s[1] <= cfg.search_max_width]
+    search_lv = fits[0] if fits else len(plan.shapes) - 1
+    s = plan.shapes[search_lv]
+    run.bar.set_postfix_str(f"level {search_lv} depth search")
+    z_lidar = run.z_lidar(search_lv)
+    sp = run.problem(search_lv, z_lidar, patch_size=cfg.search_patch_size)
+    sframes = [sp.frames[k] for k in plan.search_idx]
+    sp.calibrate_scale(z_lidar, sframes)
+    lo = hi = None
+    if cfg.lidar_init == "constant_1m":
+        lo, hi = 0.15, 1.2
+    radius = cfg.search_window_px * s[1] / FULL_WIDTH
+    z_search, acc = plane_sweep(
+        sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
+        cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
+        cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
+        lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1))
+    run.timings["search_seconds"] = time.perf_counter() - t0
+    return z_search, search_lv, float(acc.mean())
+
+
+def _level_weights(cfg: ClassicConfig, problem: LevelProblem) -> LevelWeights:
+    wx, wy = edge_weights(problem.I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
+    return LevelWeights(
+        alpha=cfg.alpha, beta=cfg.conf_prior_weight, lam=cfg.smooth_weight,
+        kappa=cfg.conf_kappa, conf_min=cfg.conf_min,
+        update_c=cfg.update_confidence and cfg.use_offsets,
+        max_step_px=cfg.max_step_px, lm_damping=cfg.lm_damping,
+        linear_solver=cfg.linear_solver, cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter,
+        depth_min=cfg.depth_min_m, wx=wx, wy=wy,
+    )
+
+
+def _level_start(run: _Run, lv: int, state, z_search, search_lv, z_lidar):
+    """Baseline, LiDAR target and initial state of level ``lv``."""
+    cfg = run.cfg
+    s = run.plan.shapes[lv]
+    if not cfg.use_offsets:
+        base = (np.full(s, float(np.median(z_lidar))) if state is None
+                else _resize(state.base, s))
+    elif z_search is not None:
+        # offsets are relative to the search-corrected baseline: smoothing
+        # offsets to the blurred Z_avg would spread its edge blur sideways
+        base = z_search if lv == search_lv else _resize_depth(z_search, s)
+    else:
+        base = z_lidar.copy()
+    target = base if (z_search is not None and cfg.lidar_target == "search") else z_lidar
+    update_c = cfg.update_confidence and cfg.use_offsets
+    init_c = None
+    if state is None:
+        state = LevelState(dz=np.zeros(s), c=np.ones(s), base=base)
+        init_c = np.zeros(s, bool) if update_c else None
+    else:
+        z_up = _resize(state.depth(), s)
+        c_up = np.clip(_resize(state.c, s), cfg.conf_min, 1.0) if update_c else np.ones(s)
+        state = LevelState(dz=(z_up - base) / c_up, c=c_up, base=base)
+    return state, target, init_c
+
+
+def _level_loop(run: _Run, z_search, search_lv):
+    """Coarse-to-fine depth (and pose) refinement (stage 4)."""
+    cfg, plan = run.cfg, run.plan
+    logs: list[LevelLog] = []
+    state = None
+    for step, lv in enumerate(reversed(range(len(plan.shapes)))):
+        z_lidar = run.z_lidar(lv)
+        problem = run.problem(lv, z_lidar)
+        wts = _level_weights(cfg, problem)
+        state, problem.z_lidar, init_c = _level_start(run, lv, state, z_search, search_lv,
+                                                      z_lidar)
+        idx = plan.level_idx[lv]
+        state, _, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
+                                    frames=[problem.frames[k] for k in idx], bar=run.bar,
+                                    init_c=init_c)
+        for _ in range(cfg.pose_rounds if run.pose_level(lv) else 0):
+            # poses given the refined depth, then the depth given the new poses
+            g = _pose_round(run, problem, lv, state.depth().astype(np.float32),
+                            state.c0 if state.c0 is not None else None, idx)
+            state.dz = (state.depth() / g - state.base) / state.c
+            state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
+                                        level=lv, frames=[problem.frames[k] for k in idx],
+                                        bar=run.bar, log=log)
+        if not wts.update_c:
+            state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
+        logs.append(log)
+    return state, logs
+
+
+def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> DepthResult:
+    """The result (stage 5): depth, confidence, poses and diagnostics."""
+    cfg, plan, bundle = run.cfg, run.plan, run.bundle
+    depth = state.depth().astype(np.float32)
+    conf = state.c if cfg.use_offsets else state.c0
+    T_all = np.stack([np.eye(4)] + [bundle.T_qry_from_ref(i) for i in range(1, bundle.num_frames)])
+    for i, fp in run.poses.frames.items():
+        T_all[i] = fp.T
+    extras = {
+        "level_shapes": [list(plan.shapes[lg.level]) for lg in logs],
+        "level_seconds": [lg.seconds for lg in logs],
+        "level_iterations": [lg.iterations for lg in logs],
+        "level_rejected": [lg.rejected for lg in logs],
+        "level_objective_start": [lg.objective[0] for lg in logs],
+        "level_objective_end": [lg.objective[-1] for lg in logs],
+        "search_accepted_fraction": accepted_frac,
+        "search_seconds": run.timings.get("search_seconds", 0.0),
+        "frames_used": len(plan.qry),
+        "level_frames": [len(plan.level_idx[lg.level]) for lg in logs],
+        "cache_mb": run.cache.nbytes() / 1e6,
+        "poses_refined": bool(cfg.refine_poses),
+        "pose_rounds": run.pose_log,
+        "pose_scale_history": run.poses.scale_history,
+        **{k: v for k, v in run.timings.items() if k != "search_seconds"},
+    }
+    out_cfg = cfg.to_dict()
+    out_cfg["frames_used"] = len(plan.qry)
+    return DepthResult(depth, conf.astype(np.float32), "classic",
+                       time.perf_counter() - t_start, config=out_cfg, extras=extras,
+                       T_qry_from_ref=T_all)
+
+
 def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:
-    """Refine the reference depth with the explicit offset + confidence fields.
+    """Refine the reference depth (and the query poses) with the explicit solver.
 
     Parameters
     ----------
@@ -149,172 +472,16 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     -------
     DepthResult
         ``method="classic"``, ``depth`` and ``confidence`` (the field ``c``) at
-        image resolution; ``extras`` has per-level timings and objectives.
+        image resolution, ``T_qry_from_ref`` (N, 4, 4): the refined relative poses
+        of the query frames used (the stored ones for the others, and all of them
+        with ``refine_poses=false``); ``extras`` has per-level timings,
+        objectives and the scale gauge's history.
     """
     request = request or RefineRequest()
-    cfg = load_config(request.config_path, request.overrides)
-    if request.preset not in (None, "default"):
-        raise HndrError(f"preset: method 'classic' has no preset {request.preset!r} "
-                        "(use --config FILE)")
-    if not bundle.has_images:
-        raise HndrError(f"{bundle.path.name}: pose-only bundle has no images")
+    plan = _plan(bundle, request)
     t_start = time.perf_counter()
-    qry = select_frames(bundle, request.frames)
-    if cfg.max_frames_per_pass is not None and len(qry) > cfg.max_frames_per_pass:
-        pick = np.linspace(0, len(qry) - 1, cfg.max_frames_per_pass).round().astype(int)
-        qry = [qry[k] for k in sorted(set(pick.tolist()))]
-    from hndr_classic.bundle.reader import require_parallax
-
-    require_parallax(bundle, [0] + qry)
-
-    shape = bundle.image_shape
-    shapes = level_shapes(shape, cfg)
-    n_levels = len(shapes)
-    iters = _iterations(cfg, n_levels)
-
-    t0 = time.perf_counter()
-    zavg_frames = None if request.frames is None else sorted(set(request.frames) | {0})
-    zlow, _ = z_avg_lowres(bundle, zavg_frames)
-    t_zavg = time.perf_counter() - t0
-
-    n_q = len(qry)
-    # query frames of each level's Gauss-Newton passes: all, except on levels
-    # larger than fine_level_pixels (full resolution), where a pass over 120
-    # frames costs ~45 s on this machine: the fine_max_frames largest baselines
-    base_mm = bundle.baselines_m()
-    order = sorted(range(n_q), key=lambda k: (-base_mm[qry[k]], qry[k]))
-    level_idx = {}
-    for lv, s in enumerate(shapes):
-        big = s[0] * s[1] > cfg.fine_level_pixels
-        if big and cfg.fine_max_frames is not None and n_q > cfg.fine_max_frames:
-            level_idx[lv] = sorted(order[: cfg.fine_max_frames])
-        else:
-            level_idx[lv] = list(range(n_q))
-    total = n_q + sum((it + 1) * len(level_idx[lv])
-                      for it, lv in zip(iters, reversed(range(n_levels))))
-    if cfg.search and cfg.use_offsets:
-        total += (cfg.search_candidates + 1) * min(cfg.search_frames, n_q)
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=total, desc="classic", unit="frame", file=sys.stderr,
-               dynamic_ncols=True, leave=False, disable=not request.progress)
-    bar.set_postfix_str("loading frames")
-    t0 = time.perf_counter()
-    cache = FrameCache(bundle, [0] + qry, shapes, bar=None)
-    bar.update(n_q)
-    t_load = time.perf_counter() - t0
-
-    K0 = bundle.K[0]
-    geoms = {lv: [] for lv in range(n_levels)}
-    for i in qry:
-        T = bundle.T_qry_from_ref(i)
-        for lv, s in enumerate(shapes):
-            geoms[lv].append(FrameGeometry.from_pose(
-                i, level_intrinsics(K0, shape, s), T, level_intrinsics(bundle.K[i], shape, s)))
-
-    # search frames: largest baselines first (deterministic)
-    search_idx = sorted(order[: min(cfg.search_frames, n_q)])
-
-    logs: list[LevelLog] = []
-    state = None
-    accepted_frac = 0.0
-    use_search = cfg.search and cfg.use_offsets
-    t_search = 0.0
-    z_search = None  # LiDAR depth with the search's edge hypotheses, on level `search_lv`
-    search_lv = None
-    if use_search:
-        # the search runs first, on the finest level at most search_max_width wide:
-        # the parallax of a depth edge is largest there, and the coarse levels
-        # then start from a baseline whose edges are already sharp
-        t0 = time.perf_counter()
-        fits = [lv for lv, s in enumerate(shapes) if s[1] <= cfg.search_max_width]
-        search_lv = fits[0] if fits else n_levels - 1
-        s = shapes[search_lv]
-        bar.set_postfix_str(f"level {search_lv} depth search")
-        z_lidar = (np.ones(s) if cfg.lidar_init == "constant_1m"
-                   else upsample_depth(zlow, s).astype(np.float64))
-        sp = _level_problem(cfg, cache, geoms, search_lv, s, z_lidar,
-                            patch_size=cfg.search_patch_size)
-        sframes = [geoms[search_lv][k] for k in search_idx]
-        sp.calibrate_scale(z_lidar, sframes)
-        lo = hi = None
-        if cfg.lidar_init == "constant_1m":
-            lo, hi = 0.15, 1.2
-        radius = cfg.search_window_px * s[1] / FULL_WIDTH
-        z_search, acc = plane_sweep(
-            sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
-            cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
-            cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
-            lo=lo, hi=hi, progress=lambda: bar.update(cfg.search_candidates + 1))
-        accepted_frac = float(acc.mean())
-        t_search = time.perf_counter() - t0
-    for step, lv in enumerate(reversed(range(n_levels))):
-        s = shapes[lv]
-        if cfg.lidar_init == "constant_1m":
-            z_lidar = np.ones(s)
-        else:
-            z_lidar = upsample_depth(zlow, s).astype(np.float64)
-        problem = _level_problem(cfg, cache, geoms, lv, s, z_lidar)
-        wx, wy = edge_weights(problem.I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
-        wts = LevelWeights(
-            alpha=cfg.alpha, beta=cfg.conf_prior_weight, lam=cfg.smooth_weight,
-            kappa=cfg.conf_kappa, conf_min=cfg.conf_min,
-            update_c=cfg.update_confidence and cfg.use_offsets,
-            max_step_px=cfg.max_step_px, lm_damping=cfg.lm_damping,
-            linear_solver=cfg.linear_solver, cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter,
-            depth_min=cfg.depth_min_m, wx=wx, wy=wy,
-        )
-        if not cfg.use_offsets:
-            base = (np.full(s, float(np.median(z_lidar))) if state is None
-                    else _resize(state.base, s))
-        elif z_search is not None:
-            # offsets are relative to the search-corrected baseline: smoothing
-            # offsets to the blurred Z_avg would spread its edge blur sideways
-            base = z_search if lv == search_lv else _resize_depth(z_search, s)
-        else:
-            base = z_lidar.copy()
-        if z_search is not None and cfg.lidar_target == "search":
-            # the LiDAR term pulls toward the search-corrected LiDAR depth: at a
-            # silhouette Z_avg is a foreground/background mixture, not a measurement
-            problem.z_lidar = base
-        init_c = None
-        if state is None:
-            state = LevelState(dz=np.zeros(s), c=np.ones(s), base=base)
-            init_c = np.zeros(s, bool) if wts.update_c else None
-        else:
-            z_up = _resize(state.depth(), s)
-            c_up = np.clip(_resize(state.c, s), cfg.conf_min, 1.0)
-            if not wts.update_c:
-                c_up = np.ones(s)
-            state = LevelState(dz=(z_up - base) / c_up, c=c_up, base=base)
-        lv_frames = [geoms[lv][k] for k in level_idx[lv]]
-        state, d, log = solve_level(problem, state, wts, iters[step], level=lv,
-                                    frames=lv_frames,
-                                    bar=bar, init_c=init_c)
-        if not wts.update_c:
-            state.c0 = state.c0 if state.c0 is not None else np.ones(s)
-        logs.append(log)
-    bar.close()
-
-    depth = state.depth().astype(np.float32)
-    conf = state.c if cfg.use_offsets else state.c0
-    runtime = time.perf_counter() - t_start
-    extras = {
-        "level_shapes": [list(shapes[lg.level]) for lg in logs],
-        "level_seconds": [lg.seconds for lg in logs],
-        "level_iterations": [lg.iterations for lg in logs],
-        "level_rejected": [lg.rejected for lg in logs],
-        "level_objective_start": [lg.objective[0] for lg in logs],
-        "level_objective_end": [lg.objective[-1] for lg in logs],
-        "zavg_seconds": t_zavg,
-        "load_seconds": t_load,
-        "search_accepted_fraction": accepted_frac,
-        "search_seconds": t_search,
-        "frames_used": len(qry),
-        "level_frames": [len(level_idx[lg.level]) for lg in logs],
-        "cache_mb": cache.nbytes() / 1e6,
-    }
-    out_cfg = cfg.to_dict()
-    out_cfg["frames_used"] = len(qry)
-    return DepthResult(depth, conf.astype(np.float32), "classic", runtime,
-                       config=out_cfg, extras=extras)
+    run = _load(bundle, plan, request)
+    z_search, search_lv, accepted = _search(run)
+    state, logs = _level_loop(run, z_search, search_lv)
+    run.bar.close()
+    return _output(run, state, logs, accepted, t_start)

@@ -144,6 +144,45 @@ class ClassicConfig:
         larger ones use ``cv2.remap`` (faster; exact on float32 in the OpenCV used here, 1/32 px quantised in older builds).
     depth_min_m : float
         Clamp of the refined depth (the paper's code clamps at 0.05 m).
+    refine_poses : bool
+        Estimate a 6-DoF correction of every query frame's relative pose jointly
+        with the depth (alternating pose and depth steps, coarse to fine;
+        ``hndr_classic/explicit/poses.py``). ``False`` trusts the stored poses
+        (the paper's behaviour, and this solver's before pose refinement).
+    pose_sigma_rot_deg : float
+        Prior standard deviation of each rotation component of a correction.
+        A phone MEMS gyroscope's angle random walk (0.1-0.3 deg/sqrt(h)) integrates
+        to under 0.01 deg over a 2 s burst, so visual-inertial orientation is the
+        most reliable part of a stored pose; the prior keeps the rotation from
+        absorbing what translation or depth should explain (for a near-planar
+        scene a rotation and a translation move the image almost alike).
+    pose_sigma_abs_mm : float
+        Prior translation standard deviation independent of the path (per-frame
+        tracking noise of frame ``q`` and frame 0 combined, plus drift).
+    pose_sigma_rel : float
+        Prior translation standard deviation proportional to the stored baseline:
+        the path-scale error of monocular-inertial tracking (a few percent over a
+        few millimetres). Also the stored path's weight in the scale gauge.
+    pose_robust_k : float
+        Cauchy scale of the prior's Mahalanobis norm: corrections beyond about
+        ``k`` sigma are penalised only logarithmically (badly tracked frames).
+    pose_iterations : int
+        Gauss-Newton iterations per frame in each pose step.
+    pose_max_level_pixels : int
+        Pose steps run on the finest pyramid level with at most this many pixels
+        (default: 480x360; a pose step costs ~3 warps per frame, and registration
+        bias is a fraction of a pixel at any level, so finer is better).
+    pose_rounds : int
+        Alternations (pose step, scale gauge, depth iterations) on that level.
+    pose_blur_px : float
+        Gaussian blur (pixels of the level) of both images in the pose step only,
+        against the pixel-locking bias of bilinear registration (0 = off).
+    pose_refit_iterations : int
+        Gauss-Newton depth iterations after each level's pose step.
+    lidar_scale_sigma : float
+        Relative standard deviation of the LiDAR's global scale (the scale gauge
+        weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
+        phone time-of-flight depth at tabletop range, not measured here).
     """
 
     patch_size: int = 11
@@ -186,6 +225,17 @@ class ClassicConfig:
     border_px: int = 0
     exact_sampling_max_pixels: int = 400_000
     depth_min_m: float = 0.05
+    refine_poses: bool = True
+    pose_sigma_rot_deg: float = 0.01
+    pose_sigma_abs_mm: float = 0.2
+    pose_sigma_rel: float = 0.03
+    pose_robust_k: float = 3.0
+    pose_iterations: int = 2
+    pose_max_level_pixels: int = 200_000
+    pose_refit_iterations: int = 2
+    pose_rounds: int = 2
+    pose_blur_px: float = 1.0
+    lidar_scale_sigma: float = 0.01
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -198,13 +248,16 @@ _CHOICES = {
     "linear_solver": ("cg", "amg", "direct"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
-             "cg_tol", "depth_min_m"}
+             "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
+             "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
-           "search_min_range_m"}
+           "search_min_range_m", "pose_blur_px"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
-            "exact_sampling_max_pixels": 0, "fine_level_pixels": 0}
+            "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
+            "pose_max_level_pixels": 0, "pose_refit_iterations": 0,
+            "pose_rounds": 1}
 
 
 def _type_name(f) -> str:

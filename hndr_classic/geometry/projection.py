@@ -156,6 +156,38 @@ def project_jacobian(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return J
 
 
+def project_jacobian_pose(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Jacobian of :func:`project` with respect to a left pose perturbation.
+
+    For a point ``p = T_cam_from_x @ q`` and the perturbed pose
+    ``exp(xi) @ T_cam_from_x`` with ``xi = (omega, v)`` (rotation vector first,
+    then translation, both in the camera frame), ``p(xi) = so3_exp(omega) p + v``
+    and ``dp/dxi = [-[p]_x | I]`` at ``xi = 0``, so the Jacobian is
+    ``project_jacobian(p) @ [-[p]_x | I]``.
+
+    Parameters
+    ----------
+    points_cam : (..., 3) array
+        Points in camera coordinates (``z > 0``).
+    K : (3, 3) array
+
+    Returns
+    -------
+    J : (..., 2, 6) float64 array
+        ``d pixel / d (omega_x, omega_y, omega_z, v_x, v_y, v_z)``.
+    """
+    p = _check_last(points_cam, 3, "points_cam").astype(np.float64)
+    Jp = project_jacobian(p, K)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    dp = np.zeros(p.shape[:-1] + (3, 6))
+    # -[p]_x
+    dp[..., 0, 1], dp[..., 0, 2] = z, -y
+    dp[..., 1, 0], dp[..., 1, 2] = -z, x
+    dp[..., 2, 0], dp[..., 2, 1] = y, -x
+    dp[..., 0, 3] = dp[..., 1, 4] = dp[..., 2, 5] = 1.0
+    return Jp @ dp
+
+
 def reproject(
     pixels_ref: np.ndarray,
     depth_ref: np.ndarray,

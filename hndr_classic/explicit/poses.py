@@ -1,0 +1,406 @@
+"""Refinement of the stored relative poses: the explicit solver's pose step.
+
+Unknowns: a 6-DoF correction of every query frame's relative pose,
+``T_qry_from_ref = exp(xi_q) @ T_qry_from_ref_stored`` with ``xi = (omega, v)``
+(rotation vector, then translation; query-camera frame). Correcting the relative
+poses rather than each frame's world pose is the gauge choice for frame 0: the
+depth map lives in frame 0's camera, so frame 0's own tracking error is exactly a
+common part of every ``xi_q`` (plus a rigid motion of the surface, which the depth
+map in frame 0 does not see), and it is estimated with them.
+
+Given the depth, the frames decouple: each ``xi_q`` minimises its own frame's
+part of the level objective (docs/explicit-solver.md)::
+
+    E_q(xi) = sum_x rho(P_q(x; z, xi)) / var + rho_prior(|xi|_S^2)
+
+with ``var`` the photometric residual variance of the level (estimated from the
+data: the median patch energy at the level's start), and
+``|xi|_S^2 = sum_k (xi_k / sigma_k)^2`` the prior's Mahalanobis norm with
+``sigma = (sigma_rot x 3, sigma_t,q x 3)``, ``sigma_t,q = sqrt(sigma_abs^2 +
+(sigma_rel |b_q|)^2)`` (``b_q`` the stored baseline: tracking error grows with the
+path). ``rho_prior(m2) = k^2 log(1 + m2 / k^2)`` is Cauchy, so a few badly tracked
+frames can move well beyond the prior's sigma when the images ask for it.
+A Gauss-Newton step solves a 6x6 system per frame::
+
+    (N / var + w_p S^-2) delta = -(b / var + w_p S^-2 xi),   w_p = 1 / (1 + m2 / k^2)
+
+with ``N = sum_y W J J^T`` and ``b = sum_y W J e`` over reference pixels ``y``,
+``J = dI_q/dx . dx_q/dxi`` and ``W = G * (rho'(P) full)`` the patch weights
+spread back onto pixels (the patch energy is a Gaussian-filtered per-pixel
+product, so its gradient is the filtered weight times the per-pixel one).
+
+Scale gauge: photometry sees only depth / baseline. :func:`fix_scale` divides the
+depth and every translation by a common factor chosen from the LiDAR
+(``median(z / Z_lidar)`` over textured pixels) and from the stored path (the
+least-squares ratio of refined to stored translations), weighted by the inverse
+variances ``lidar_scale_sigma`` and ``pose_scale_sigma``: "LiDAR fixes the
+scale, photometry the shape", with the stored path as a weak second opinion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hndr_classic.explicit.model import (
+    FrameGeometry,
+    LevelProblem,
+    bilinear_exact_grad,
+    remap_grad,
+    robust_rho,
+    robust_weight,
+)
+from hndr_classic.geometry.pose import invert_rigid, so3_exp, so3_log
+
+
+# ------------------------------------------------------------------ the unknowns
+def pose_correction(T_qry_from_ref: np.ndarray, T_stored: np.ndarray) -> np.ndarray:
+    """``xi`` with ``exp(xi) @ T_stored = T_qry_from_ref`` (rotation first).
+
+    ``exp`` here is ``[so3_exp(omega) | v]`` (rotation, then translation added),
+    the first-order SE(3) map used by the perturbation of
+    :func:`hndr_classic.geometry.projection.project_jacobian_pose`.
+
+    Returns
+    -------
+    xi : (6,) float64 array
+    """
+    D = np.asarray(T_qry_from_ref, np.float64) @ invert_rigid(T_stored)
+    return np.concatenate([so3_log(D[:3, :3]), D[:3, 3]])
+
+
+def apply_correction(delta: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``[so3_exp(omega) | v] @ T`` for ``delta = (omega, v)``; (4, 4) float64."""
+    E = np.eye(4)
+    E[:3, :3] = so3_exp(delta[:3])
+    E[:3, 3] = delta[3:]
+    return E @ np.asarray(T, np.float64)
+
+
+@dataclass
+class PosePrior:
+    """Prior of one frame's correction (see the module docstring).
+
+    Attributes
+    ----------
+    sigma_rot_rad : float
+    sigma_t_m : float
+        ``sqrt(sigma_abs^2 + (sigma_rel |b_q|)^2)`` of this frame.
+    robust_k : float
+        Cauchy scale of the Mahalanobis norm (``inf`` = Gaussian prior).
+    """
+
+    sigma_rot_rad: float
+    sigma_t_m: float
+    robust_k: float = 3.0
+
+    @property
+    def precision(self) -> np.ndarray:
+        """``S^-2``: (6,) inverse variances."""
+        return np.array([self.sigma_rot_rad ** -2] * 3 + [self.sigma_t_m ** -2] * 3)
+
+    def mahalanobis2(self, xi: np.ndarray) -> float:
+        return float(np.sum(self.precision * xi * xi))
+
+    def energy(self, xi: np.ndarray) -> float:
+        m2 = self.mahalanobis2(xi)
+        if not np.isfinite(self.robust_k):
+            return m2
+        k2 = self.robust_k ** 2
+        return float(k2 * np.log1p(m2 / k2))
+
+    def weight(self, xi: np.ndarray) -> float:
+        if not np.isfinite(self.robust_k):
+            return 1.0
+        return float(1.0 / (1.0 + self.mahalanobis2(xi) / self.robust_k ** 2))
+
+
+@dataclass
+class FramePose:
+    """Stored and current relative pose of one query frame.
+
+    Attributes
+    ----------
+    index : int
+    T_stored : (4, 4) float64 array
+        ``T_qry_from_ref`` from the bundle.
+    T : (4, 4) float64 array
+        Current estimate.
+    prior : PosePrior
+    """
+
+    index: int
+    T_stored: np.ndarray
+    T: np.ndarray
+    prior: PosePrior
+    steps: int = 0
+    rejected: int = 0
+
+    @property
+    def xi(self) -> np.ndarray:
+        return pose_correction(self.T, self.T_stored)
+
+
+@dataclass
+class PoseSet:
+    """The poses of all query frames, and the geometry of every pyramid level.
+
+    Attributes
+    ----------
+    frames : dict int -> FramePose
+    K_ref_levels : list of (3, 3) arrays
+        Reference intrinsics per level.
+    K_qry_levels : dict int -> list of (3, 3) arrays
+        Query intrinsics per frame and level.
+    """
+
+    frames: dict[int, FramePose]
+    K_ref_levels: list
+    K_qry_levels: dict
+    scale_history: list = field(default_factory=list)
+
+    def geometry(self, index: int, level: int) -> FrameGeometry:
+        return FrameGeometry.from_pose(index, self.K_ref_levels[level], self.frames[index].T,
+                                       self.K_qry_levels[index][level])
+
+    def geometries(self, indices, level: int) -> list[FrameGeometry]:
+        return [self.geometry(i, level) for i in indices]
+
+    def scale_translations(self, factor: float) -> None:
+        for fp in self.frames.values():
+            fp.T = fp.T.copy()
+            fp.T[:3, 3] *= factor
+
+    def path_scale(self) -> float:
+        """Least-squares ratio of the current to the stored translations."""
+        num = sum(float(fp.T[:3, 3] @ fp.T_stored[:3, 3]) for fp in self.frames.values())
+        den = sum(float(fp.T_stored[:3, 3] @ fp.T_stored[:3, 3]) for fp in self.frames.values())
+        return num / den if den > 0 else 1.0
+
+
+def make_pose_set(bundle_T_qry_from_ref: dict[int, np.ndarray], baselines_m: dict[int, float],
+                  K_ref_levels, K_qry_levels, sigma_rot_deg: float, sigma_abs_mm: float,
+                  sigma_rel: float, robust_k: float) -> PoseSet:
+    """A :class:`PoseSet` at the stored poses with the configured priors.
+
+    Parameters
+    ----------
+    bundle_T_qry_from_ref : dict frame -> (4, 4) array
+        Stored relative poses.
+    baselines_m : dict frame -> float
+        Stored baselines ``|c_q - c_ref|``.
+    """
+    frames = {}
+    for i, T in bundle_T_qry_from_ref.items():
+        s_t = float(np.hypot(sigma_abs_mm * 1e-3, sigma_rel * baselines_m[i]))
+        prior = PosePrior(float(np.radians(sigma_rot_deg)), s_t, robust_k)
+        T = np.asarray(T, np.float64)
+        frames[i] = FramePose(i, T.copy(), T.copy(), prior)
+    return PoseSet(frames, list(K_ref_levels), dict(K_qry_levels))
+
+
+# ------------------------------------------------------------------ data pass
+@dataclass
+class PoseNormalEquations:
+    """Gauss-Newton terms of one frame's photometric energy w.r.t. ``xi``.
+
+    Attributes
+    ----------
+    N : (6, 6) float64 array
+        ``sum W J J^T``.
+    b : (6,) float64 array
+        ``sum W J e``.
+    energy : float
+        ``sum_x rho(P_q(x)) full(x)`` at the current pose.
+    disp : (2, 6, M) float32 array
+        ``dx_q/dxi`` on a subsample of valid pixels (for the step limit).
+    """
+
+    N: np.ndarray
+    b: np.ndarray
+    energy: float
+    disp: np.ndarray
+
+
+def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
+                          z: np.ndarray, image: np.ndarray | None = None
+                          ) -> PoseNormalEquations:
+    """Warp one query frame at depth ``z`` and accumulate its pose normal equations.
+
+    Parameters
+    ----------
+    problem : LevelProblem
+        The level (its ``s2`` must be set).
+    fg : FrameGeometry
+        The frame at its current pose.
+    K_qry : (3, 3) array
+        The frame's intrinsics at this level.
+    z : (H, W) float32 array
+        Reference depth, metres.
+
+    Returns
+    -------
+    PoseNormalEquations
+    """
+    img = problem.get_image(fg.index) if image is None else image
+    Hq, Wq = img.shape
+    z = np.asarray(z, np.float32)
+    a0, a1, a2 = problem.rays(fg)
+    k0, k1, k2 = (np.float32(x) for x in fg.k)
+    h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
+    front = h2 > 1e-6
+    inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
+    uq, vq = h0 * inv, h1 * inv
+    m = front & np.isfinite(uq) & np.isfinite(vq)
+    m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+    uq = np.where(m, uq, np.float32(0.0))
+    vq = np.where(m, vq, np.float32(0.0))
+    if problem.exact_sampling:
+        val, gu, gv = bilinear_exact_grad(img, uq, vq)
+    else:
+        val, gu, gv = remap_grad(img, uq, vq)
+    mf = m.astype(np.float32)
+    e = (val - problem.I_ref) * mf
+    # query-camera point p = K_q^-1 h, and d(u, v)/dp (general upper-triangular K)
+    K = np.asarray(K_qry, np.float64)
+    fx, sk, cx, fy, cy = (np.float32(v) for v in (K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]))
+    pz = h2
+    py = (h1 - cy * h2) / fy
+    px = (h0 - sk * py - cx * h2) / fx
+    ux, uy, uz = fx * inv, sk * inv, -(uq - cx) * inv
+    vy, vz = fy * inv, -(vq - cy) * inv
+    # rows of d(u)/d(omega, v) and d(v)/d(omega, v) with dp/dxi = [-[p]_x | I]
+    du = [uy * -pz + uz * py, ux * pz - uz * px, -ux * py + uy * px, ux, uy, uz]
+    dv = [vy * -pz + vz * py, -vz * px, vy * px, np.zeros_like(vy), vy, vz]
+    J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
+    C = problem._G(e * e)
+    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.photo_mask.astype(np.float32)
+    w = robust_weight(C, problem.s2, problem.robust).astype(np.float32) * full
+    W = problem._G(w) * mf
+    energy = float(np.sum(robust_rho(C, problem.s2, problem.robust) * full, dtype=np.float64))
+    N = np.empty((6, 6))
+    b = np.empty(6)
+    WJ = [W * Jk for Jk in J]
+    for r in range(6):
+        b[r] = float(np.sum(WJ[r] * e, dtype=np.float64))
+        for c in range(r, 6):
+            N[r, c] = N[c, r] = float(np.sum(WJ[r] * J[c], dtype=np.float64))
+    sub = (slice(None, None, 4), slice(None, None, 4))
+    sel = (W[sub] > 0)
+    disp = np.stack([np.stack([d[sub][sel] for d in du]),
+                     np.stack([d[sub][sel] for d in dv])]).astype(np.float32)
+    return PoseNormalEquations(N, b, energy, disp)
+
+
+def pose_step(fp: FramePose, ne: PoseNormalEquations, var: float, max_step_px: float
+              ) -> np.ndarray:
+    """The damped, step-limited Gauss-Newton increment ``delta`` of one frame."""
+    P = fp.prior.precision
+    xi = fp.xi
+    wp = fp.prior.weight(xi)
+    A = ne.N / var + np.diag(wp * P)
+    g = ne.b / var + wp * P * xi
+    try:
+        delta = -np.linalg.solve(A, g)
+    except np.linalg.LinAlgError:
+        return np.zeros(6)
+    if ne.disp.shape[-1]:
+        move = np.abs(np.einsum("dkm,k->dm", ne.disp, delta)).max()
+        if move > max_step_px:
+            delta *= max_step_px / move
+    return delta
+
+
+def frame_objective(fp: FramePose, ne: PoseNormalEquations, var: float) -> float:
+    return ne.energy / var + fp.prior.energy(fp.xi)
+
+
+def refine_frame_pose(problem: LevelProblem, poses: PoseSet, index: int, level: int,
+                      z: np.ndarray, var: float, iterations: int, max_step_px: float) -> float:
+    """Gauss-Newton iterations on one frame's pose at fixed depth.
+
+    Each iteration costs one warp of the frame; a step that raises the frame's
+    objective is halved once, then abandoned. Updates ``poses.frames[index].T``.
+
+    Returns
+    -------
+    objective : float
+        The frame's objective at the returned pose.
+    """
+    fp = poses.frames[index]
+    K_q = poses.K_qry_levels[index][level]
+    img = problem.get_image(index)
+    ne = pose_normal_equations(problem, poses.geometry(index, level), K_q, z, img)
+    E = frame_objective(fp, ne, var)
+    tries = 0
+    it = 0
+    delta = pose_step(fp, ne, var, max_step_px)
+    while it < iterations:
+        T_old = fp.T
+        fp.T = apply_correction(delta, T_old)
+        ne_new = pose_normal_equations(problem, poses.geometry(index, level), K_q, z, img)
+        E_new = frame_objective(fp, ne_new, var)
+        if E_new <= E:
+            ne, E = ne_new, E_new
+            fp.steps += 1
+            it += 1
+            tries = 0
+            if it < iterations:
+                delta = pose_step(fp, ne, var, max_step_px)
+        else:
+            fp.T = T_old
+            fp.rejected += 1
+            tries += 1
+            if tries > 1:
+                break
+            delta = 0.5 * delta
+            it += 1
+    return E
+
+
+def residual_variance(problem: LevelProblem) -> float:
+    """Photometric residual variance of a level (median patch energy, from the data)."""
+    return max(problem.s2 / problem.robust_scale, 1e-12)
+
+
+def lidar_scale(z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray) -> float:
+    """Weighted median of ``z / Z_lidar``: how much deeper than the LiDAR the depth is.
+
+    Parameters
+    ----------
+    z, z_lidar : (H, W) arrays
+        Current depth and the LiDAR depth (metres).
+    weight : (H, W) array
+        Non-negative; the photometric confidence, so that textureless pixels (which
+        follow the LiDAR term whatever the scale) do not vote.
+    """
+    ok = np.isfinite(z) & np.isfinite(z_lidar) & (z_lidar > 0) & (weight > 0)
+    if ok.sum() < 16:
+        return 1.0
+    r = (z[ok] / z_lidar[ok]).ravel()
+    w = weight[ok].ravel()
+    order = np.argsort(r)
+    cw = np.cumsum(w[order])
+    return float(r[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def combined_scale(s_lidar: float, s_path: float, lidar_sigma: float, path_sigma: float) -> float:
+    """Inverse-variance mean of two log-scale estimates (the factor to divide by)."""
+    wl, wp = lidar_sigma ** -2, path_sigma ** -2
+    return float(np.exp((wl * np.log(s_lidar) + wp * np.log(s_path)) / (wl + wp)))
+
+
+def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray,
+              lidar_sigma: float, path_sigma: float) -> float:
+    """Divide every translation by the combined scale; returns the factor ``g``.
+
+    The caller divides the depth by the same ``g`` (images are unchanged: a pinhole
+    camera sees ``(g z, g t)`` exactly as ``(z, t)``).
+    """
+    s_l = lidar_scale(z, z_lidar, weight)
+    s_p = poses.path_scale()
+    g = combined_scale(s_l, s_p, lidar_sigma, path_sigma)
+    poses.scale_translations(1.0 / g)
+    poses.scale_history.append({"lidar": s_l, "path": s_p, "applied": g})
+    return g

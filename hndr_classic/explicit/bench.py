@@ -7,6 +7,15 @@ Targets of issue 3 are printed next to the measurements:
 * GT mean absolute error <= 0.8 x Z_avg's (480x360, 30 frames) / 0.5 x (full, 120);
 * PE MSE no higher than Z_avg's;
 * time <= 10 s (480x360 x 30) / 120 s and 3 GB RSS (1920x1440 x 120).
+
+Pose variants (issue 9), each a row per bundle (``--variants``):
+
+* ``refined``: the default config, stored poses refined (realistic case, first);
+* ``stored``: ``refine_poses=false``, the stored poses trusted (the paper's way);
+* ``exact``: the bundle's true poses put in place of the stored ones (the special
+  case of perfect tracking), default config.
+
+Pose errors of the stored and the written poses are printed beside the depth errors.
 """
 
 from __future__ import annotations
@@ -25,7 +34,11 @@ import numpy as np
 SCENES = ("relief", "tabletop", "motorcycle")
 
 
-def _child(bundle_path: str, out_path: str, overrides: str, frames: str) -> int:
+VARIANTS = ("refined", "stored", "exact")
+
+
+def _child(bundle_path: str, out_path: str, overrides: str, frames: str,
+           variant: str = "refined") -> int:
     """Run one refine in this (child) process and print a JSON line."""
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import refine_classic
@@ -34,7 +47,14 @@ def _child(bundle_path: str, out_path: str, overrides: str, frames: str) -> int:
 
     b = load_bundle(bundle_path)
     fr = None if frames == "all" else list(range(int(frames)))
-    req = RefineRequest(frames=fr, overrides=json.loads(overrides), progress=False)
+    ov = json.loads(overrides)
+    if variant == "stored":
+        ov["refine_poses"] = False
+    elif variant == "exact":
+        if b.gt_T_cam_from_world is None:
+            raise SystemExit("variant 'exact' needs a bundle with gt_world_to_camera")
+        b.T_cam_from_world = b.gt_T_cam_from_world.copy()
+    req = RefineRequest(frames=fr, overrides=ov, progress=False)
     t0 = time.perf_counter()
     za = refine_zavg(b, RefineRequest(frames=fr))
     t_z = time.perf_counter() - t0
@@ -49,13 +69,13 @@ def _child(bundle_path: str, out_path: str, overrides: str, frames: str) -> int:
     return 0
 
 
-def _run_child(bundle, out, overrides, frames, threads):
+def _run_child(bundle, out, overrides, frames, threads, variant="refined"):
     env = dict(os.environ)
     if threads:
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[k] = str(threads)
     cmd = [sys.executable, "-m", "hndr_classic.explicit.bench", "--_child", str(bundle),
-           str(out), json.dumps(overrides), str(frames)]
+           str(out), json.dumps(overrides), str(frames), variant]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if r.returncode != 0:
         raise RuntimeError(f"child failed on {bundle}:\n{r.stderr[-2000:]}")
@@ -72,7 +92,10 @@ def _textureless_mask(img_grey: np.ndarray) -> np.ndarray:
 
 
 def evaluate(bundle_path, out_path, frames="all") -> dict:
-    """GT and PE metrics of Z_avg, classic and the true depth."""
+    """GT and PE metrics of Z_avg, classic and the true depth; pose errors."""
+    from compare.commands.bundle_tools import evaluate_poses
+    from hndr_classic.result import load_result_poses
+
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import grey
     from hndr_classic.metrics import depth_metrics, evaluation_mask
@@ -90,6 +113,8 @@ def evaluate(bundle_path, out_path, frames="all") -> dict:
         if b.gt_depth is not None and name != "gt":
             m = depth_metrics(d, b.gt_depth)
             out[f"{name}_gt_mae_mm"] = m["gt_mae_mm"]
+            out[f"{name}_gt_bias_mm"] = m["gt_bias_mm"]
+    out.update(evaluate_poses(b, load_result_poses(out_path)))
     if b.gt_depth is not None:
         flat = _textureless_mask(grey(b.image(0))) & evaluation_mask(b.gt_depth)
         if flat.sum() > 100:
@@ -114,7 +139,7 @@ def _ensure_bundle(work: Path, scene: str, frames: int, scale: int, seed: int) -
 
 def main(argv=None) -> int:
     if argv and argv[0] == "--_child":
-        return _child(*argv[1:5])
+        return _child(*argv[1:6])
     ap = argparse.ArgumentParser(prog="hndr bench classic", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bundles", nargs="*", help="bundles to use (default: synthesise)")
@@ -130,6 +155,9 @@ def main(argv=None) -> int:
                          "the scales given by --table-scales")
     ap.add_argument("--table-scales", default="4", help="comma list, e.g. 4,2")
     ap.add_argument("--json", default=None, help="write all numbers to this file")
+    ap.add_argument("--variants", default="refined,stored",
+                    help="comma list of refined (default config), stored "
+                         "(refine_poses=false), exact (true poses in place of the stored)")
     args = ap.parse_args(argv)
 
     from hndr_classic.bundle import load_bundle
@@ -141,13 +169,20 @@ def main(argv=None) -> int:
     if not bundles:
         bundles = [_ensure_bundle(work, s, args.frames, args.scale, args.seed)
                    for s in args.scenes.split(",")]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        raise SystemExit(f"--variants: choose from {', '.join(VARIANTS)}, got {args.variants!r}")
     rows = []
+    row_paths = []
     for bp in bundles:
-        out = work / f"{bp.stem}.classic.npz"
-        run = _run_child(bp, out, overrides, "all", args.threads)
-        ev = evaluate(bp, out)
-        row = {"bundle": bp.name, **run, **ev}
-        rows.append(row)
+        for variant in variants:
+            out = work / f"{bp.stem}.classic.{variant}.npz"
+            run = _run_child(bp, out, overrides, "all", args.threads, variant)
+            ev = evaluate(bp, out)
+            rows.append({"bundle": bp.name, "variant": variant, **run, **ev})
+            row_paths.append(bp)
+    bundles = row_paths
     # Targets of issue 3 depend on the setting: full resolution (1920x1440, 120
     # frames) or the 480x360 / 30-frame one. Read each bundle's size from its file
     # rather than from its name.
@@ -160,7 +195,9 @@ def main(argv=None) -> int:
         r["mae_target"] = 0.5 if full else 0.8
         r["time_target_s"] = 120.0 if full else 10.0
         r["rss_target_mb"] = 3000.0 if full else None
-    print(f"\n{'bundle':34s} {'zavg mm':>8s} {'classic':>8s} {'ratio':>6s} {'PE zavg':>8s} "
+    for r in rows:
+        r["label"] = f"{r['bundle']}:{r['variant']}"
+    print(f"\n{'bundle:variant':42s} {'zavg mm':>8s} {'classic':>8s} {'ratio':>6s} {'PE zavg':>8s} "
           f"{'PE cls':>8s} {'PE gt':>8s} {'flat+mm':>7s} {'t zavg':>7s} {'t cls':>7s} "
           f"{'x zavg':>7s} {'RSS MB':>7s}")
     for r in rows:
@@ -171,7 +208,7 @@ def main(argv=None) -> int:
         r["meets_time"] = bool(r["wall_s"] <= r["time_target_s"])
         r["meets_rss"] = None if r["rss_target_mb"] is None else bool(
             r["rss_mb"] <= r["rss_target_mb"])
-        print(f"{r['bundle']:34s} {r.get('zavg_gt_mae_mm', np.nan):8.3f} "
+        print(f"{r['label']:42s} {r.get('zavg_gt_mae_mm', np.nan):8.3f} "
               f"{r.get('classic_gt_mae_mm', np.nan):8.3f} {ratio:6.2f} {r['zavg_pe_mse']:8.3f} "
               f"{r['classic_pe_mse']:8.3f} {r['gt_pe_mse']:8.3f} "
               f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
@@ -187,22 +224,36 @@ def main(argv=None) -> int:
         r["pe_halfway"] = bool(r["classic_pe_mse"]
                                <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
         rss_s = "" if r["meets_rss"] is None else f", RSS {'OK' if r['meets_rss'] else 'MISS'}"
-        print(f"  {r['bundle']} ({r['setting']} {r['image_shape'][0]}x{r['image_shape'][1]}, "
+        print(f"  {r['label']} ({r['setting']} {r['image_shape'][0]}x{r['image_shape'][1]}, "
               f"{r['num_frames']} frames): mae {'OK' if r['meets_mae'] else 'MISS'} "
               f"(<= {r['mae_target']}), PE {'OK' if r['meets_pe'] else 'MISS'}"
               f"{' (half-way to GT: ' + ('yes' if r['pe_halfway'] else 'no') + ')'}, "
               f"time {'OK' if r['meets_time'] else 'MISS'} (<= {r['time_target_s']:.0f} s)"
               f"{rss_s}, textureless {flat_s}")
+    print("\nbias and poses: classic mean signed error (mm); relative-pose errors of the "
+          "stored -> written poses: translation RMS mm, rotation RMS deg, baseline scale %")
+    for r in rows:
+        pose = ""
+        if "pose_stored_translation_rms_mm" in r:
+            pose = (f"t {r['pose_stored_translation_rms_mm']:.4f} -> "
+                    f"{r['pose_refined_translation_rms_mm']:.4f} mm, "
+                    f"R {r['pose_stored_rotation_rms_deg']:.4f} -> "
+                    f"{r['pose_refined_rotation_rms_deg']:.4f} deg, "
+                    f"scale {r['pose_stored_baseline_scale_pct']:+.2f} -> "
+                    f"{r['pose_refined_baseline_scale_pct']:+.2f} %")
+        print(f"  {r['label']:42s} bias {r.get('classic_gt_bias_mm', np.nan):+.3f} mm "
+              f"(Z_avg {r.get('zavg_gt_bias_mm', np.nan):+.3f})  {pose}")
     # the same numbers as a Markdown table (docs/explicit-solver.md)
-    print("\n| bundle | Z_avg GT MAE mm | classic | ratio (target) | "
+    print("\n| bundle:variant | Z_avg GT MAE mm | classic | ratio (target) | bias mm | "
           "PE MSE Z_avg / classic / GT | textureless excess mm (<= 0.2) | "
           "time s (Z_avg s) | RSS MB |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         flat = r.get("textureless_excess_mm")
-        print(f"| {r['bundle']} | {r.get('zavg_gt_mae_mm', np.nan):.3f} | "
+        print(f"| {r['label']} | {r.get('zavg_gt_mae_mm', np.nan):.3f} | "
               f"{r.get('classic_gt_mae_mm', np.nan):.3f} | {r['mae_ratio']:.2f} "
               f"(<= {r['mae_target']}) {'OK' if r['meets_mae'] else 'MISS'} | "
+              f"{r.get('classic_gt_bias_mm', np.nan):+.2f} | "
               f"{r['zavg_pe_mse']:.2f} / "
               f"{r['classic_pe_mse']:.2f} / {r['gt_pe_mse']:.2f} | "
               f"{'n/a' if flat is None else f'{flat:+.3f}'} | {r['wall_s']:.1f} "
@@ -212,7 +263,7 @@ def main(argv=None) -> int:
         print("\nscaling (first scene): frames x resolution -> classic wall s (Z_avg s)")
         scene = args.scenes.split(",")[0]
         for sc in [int(s) for s in args.table_scales.split(",")]:
-            bp = bundles[0] if (args.bundles or sc == args.scale) else _ensure_bundle(
+            bp = row_paths[0] if (args.bundles or sc == args.scale) else _ensure_bundle(
                 work, scene, args.frames, sc, args.seed)
             for nf in (8, 15, "all"):
                 run = _run_child(bp, work / f"table_{sc}_{nf}.npz", overrides, nf, args.threads)

@@ -223,6 +223,40 @@ class PoseNormalEquations:
     disp: np.ndarray
 
 
+def flow_jacobian_pose(h0: np.ndarray, h1: np.ndarray, h2: np.ndarray, K_qry: np.ndarray):
+    """``d(u_q, v_q)/dxi`` per pixel from the homogeneous query pixel ``h = K_q p``.
+
+    The float32 per-pixel form of
+    :func:`hndr_classic.geometry.projection.project_jacobian_pose` (same ``xi``
+    order and left perturbation), for maps over the reference grid.
+
+    Parameters
+    ----------
+    h0, h1, h2 : (H, W) float32 arrays
+        ``h = z M x~ + k`` (``h2 > 0``).
+    K_qry : (3, 3) array
+        Upper-triangular query intrinsics.
+
+    Returns
+    -------
+    du, dv : lists of six (H, W) float32 arrays
+    """
+    K = np.asarray(K_qry, np.float64)
+    fx, sk, cx, fy, cy = (np.float32(v) for v in (K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]))
+    inv = (1.0 / h2).astype(np.float32)
+    uq, vq = h0 * inv, h1 * inv
+    # query-camera point p = K_q^-1 h and d(u, v)/dp
+    pz = h2
+    py = (h1 - cy * h2) / fy
+    px = (h0 - sk * py - cx * h2) / fx
+    ux, uy, uz = fx * inv, sk * inv, -(uq - cx) * inv
+    vy, vz = fy * inv, -(vq - cy) * inv
+    # d(u, v)/d(omega, v) = d(u, v)/dp @ [-[p]_x | I]
+    du = [-uy * pz + uz * py, ux * pz - uz * px, -ux * py + uy * px, ux, uy, uz]
+    dv = [-vy * pz + vz * py, -vz * px, vy * px, np.zeros_like(vy), vy, vz]
+    return du, dv
+
+
 def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
                           z: np.ndarray, image: np.ndarray | None = None
                           ) -> PoseNormalEquations:
@@ -246,7 +280,8 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     img = problem.get_image(fg.index) if image is None else image
     Hq, Wq = img.shape
     z = np.asarray(z, np.float32)
-    a0, a1, a2 = problem.rays(fg)
+    # fresh rays, not the problem's cache: they change with every rotation step
+    a0, a1, a2 = fg.rays(problem.shape)
     k0, k1, k2 = (np.float32(x) for x in fg.k)
     h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
     front = h2 > 1e-6
@@ -262,17 +297,7 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
         val, gu, gv = remap_grad(img, uq, vq)
     mf = m.astype(np.float32)
     e = (val - problem.I_ref) * mf
-    # query-camera point p = K_q^-1 h, and d(u, v)/dp (general upper-triangular K)
-    K = np.asarray(K_qry, np.float64)
-    fx, sk, cx, fy, cy = (np.float32(v) for v in (K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]))
-    pz = h2
-    py = (h1 - cy * h2) / fy
-    px = (h0 - sk * py - cx * h2) / fx
-    ux, uy, uz = fx * inv, sk * inv, -(uq - cx) * inv
-    vy, vz = fy * inv, -(vq - cy) * inv
-    # rows of d(u)/d(omega, v) and d(v)/d(omega, v) with dp/dxi = [-[p]_x | I]
-    du = [uy * -pz + uz * py, ux * pz - uz * px, -ux * py + uy * px, ux, uy, uz]
-    dv = [vy * -pz + vz * py, -vz * px, vy * px, np.zeros_like(vy), vy, vz]
+    du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     C = problem._G(e * e)
     full = (problem._G(mf) > 0.999).astype(np.float32) * problem.photo_mask.astype(np.float32)

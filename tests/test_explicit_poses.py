@@ -1,0 +1,159 @@
+"""Pose refinement of the explicit solver: derivatives, recovery, gauge, end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hndr_classic.bundle import load_bundle
+from hndr_classic.explicit import api
+from hndr_classic.explicit import poses as P
+from hndr_classic.explicit.api import refine_classic
+from hndr_classic.metrics import depth_metrics
+from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
+from hndr_classic.result import RefineRequest
+from hndr_classic.synth.bundle import render_bundle
+from hndr_classic.synth.config import SynthConfig
+
+
+@pytest.fixture(scope="module")
+def relief_exact(tmp_path_factory):
+    cfg = SynthConfig("relief", num_frames=6, seed=21, scale=4).with_exact_poses()
+    return load_bundle(render_bundle(cfg, tmp_path_factory.mktemp("poses") / "r.npz"))
+
+
+@pytest.fixture(scope="module")
+def relief_tracked(tmp_path_factory):
+    # realistic tracking error (the default), a seed no default was chosen on
+    cfg = SynthConfig("relief", num_frames=12, seed=23, scale=4)
+    return load_bundle(render_bundle(cfg, tmp_path_factory.mktemp("poses") / "t.npz"))
+
+
+def _setup(bundle, blur=1.0):
+    req = RefineRequest(progress=False)
+    plan = api._plan(bundle, req)
+    run = api._load(bundle, plan, req)
+    lv = 0
+    problem = api._pose_problem(run.problem(lv, run.z_lidar(lv)), blur)
+    z = bundle.gt_depth.astype(np.float32)
+    problem.calibrate_scale(z, problem.frames)
+    return run, problem, z
+
+
+def test_pose_gradient_matches_finite_differences(relief_exact):
+    run, problem, z = _setup(relief_exact)
+    i = run.plan.qry[-1]
+    fp = run.poses.frames[i]
+    fp.T = P.apply_correction(np.array([2e-5, -1e-5, 3e-5, 5e-5, -4e-5, 2e-5]), fp.T)
+    K_q = run.poses.K_qry_levels[i][0]
+    # keep every patch well inside both images, so that no pixel enters or leaves
+    # the validity masks under the finite-difference steps (a step in the energy)
+    problem.photo_mask = np.zeros(problem.shape, bool)
+    problem.photo_mask[24:-24, 24:-24] = True
+
+    def energy(delta):
+        T0 = fp.T
+        fp.T = P.apply_correction(delta, T0)
+        problem._rays.clear()
+        e = P.pose_normal_equations(problem, run.poses.geometry(i, 0), K_q, z).energy
+        fp.T = T0
+        problem._rays.clear()
+        return e
+
+    ne = P.pose_normal_equations(problem, run.poses.geometry(i, 0), K_q, z)
+    fd = np.zeros(6)
+    for k, h in enumerate([1e-5] * 3 + [2e-6] * 3):
+        d = np.zeros(6)
+        d[k] = h
+        fd[k] = (energy(d) - energy(-d)) / (2 * h)
+    # dE/dxi = 2 b (the patch weights spread onto pixels); N is the GN curvature
+    np.testing.assert_allclose(2 * ne.b, fd, rtol=0.02, atol=0.005 * np.abs(fd).max())
+    assert np.all(np.linalg.eigvalsh(ne.N) > 0)
+
+
+def test_pose_step_recovers_a_perturbed_frame(relief_exact):
+    run, problem, z = _setup(relief_exact)
+    var = P.residual_variance(problem)
+    T_true = relative_poses(relief_exact.gt_T_cam_from_world)
+    i = run.plan.qry[2]
+    fp = run.poses.frames[i]
+    # a badly tracked frame: 0.4 mm and 0.03 deg off (several prior sigmas)
+    fp.T_stored = P.apply_correction(np.r_[np.radians([0.03, -0.02, 0.01]), 4e-4, -2e-4, 1e-4],
+                                     fp.T_stored)
+    fp.T = fp.T_stored.copy()
+    before = relative_pose_errors(fp.T[None], T_true[i][None], frames=[0])
+    for _ in range(3):
+        P.refine_frame_pose(problem, run.poses, i, 0, z, var, 3, 0.5)
+        problem._rays.clear()
+    after = relative_pose_errors(fp.T[None], T_true[i][None], frames=[0])
+    assert before["translation_rms_mm"] > 0.4
+    assert after["translation_rms_mm"] < 0.1 * before["translation_rms_mm"], after
+    assert after["rotation_rms_deg"] < 0.2 * before["rotation_rms_deg"], after
+
+
+def test_scale_gauge_combines_lidar_and_path():
+    z_l = np.full((20, 20), 0.5)
+    z = 1.02 * z_l
+    z[0, 0] = 10.0  # an outlier does not move a weighted median
+    assert P.lidar_scale(z, z_l, np.ones_like(z)) == pytest.approx(1.02)
+    # textureless pixels (weight 0) do not vote
+    w = np.ones_like(z)
+    w[:10] = 0
+    z2 = z.copy()
+    z2[:10] = z_l[:10]
+    assert P.lidar_scale(z2, z_l, w) == pytest.approx(1.02)
+    g = P.combined_scale(1.02, 1.0, 0.01, 0.03)
+    assert np.log(g) == pytest.approx(0.9 * np.log(1.02), rel=1e-9)
+    prior = P.PosePrior(np.radians(0.01), 2e-4)
+    T = np.eye(4)
+    T[:3, 3] = [3e-3, 1e-3, 0]
+    ps = P.PoseSet({1: P.FramePose(1, T.copy(), T.copy(), prior)}, [np.eye(3)], {1: [np.eye(3)]})
+    assert P.fix_scale(ps, z, z_l, np.ones_like(z), 0.01, 0.03) == pytest.approx(g)
+    np.testing.assert_allclose(ps.frames[1].T[:3, 3], T[:3, 3] / g)
+
+
+def test_refining_poses_beats_trusting_them(relief_tracked):
+    b = relief_tracked
+    T_true = relative_poses(b.gt_T_cam_from_world)
+    stored = relative_pose_errors(relative_poses(b.T_cam_from_world), T_true)
+    on = refine_classic(b, RefineRequest(progress=False))
+    off = refine_classic(b, RefineRequest(progress=False, overrides={"refine_poses": False}))
+    # the output contract: (N, 4, 4), identity first; stored poses when not refined
+    assert on.T_qry_from_ref.shape == (b.num_frames, 4, 4)
+    np.testing.assert_allclose(on.T_qry_from_ref[0], np.eye(4))
+    np.testing.assert_allclose(off.T_qry_from_ref, relative_poses(b.T_cam_from_world),
+                               atol=1e-12)
+    refined = relative_pose_errors(on.T_qry_from_ref, T_true)
+    assert refined["translation_rms_mm"] <= 0.5 * stored["translation_rms_mm"], (refined, stored)
+    assert refined["rotation_rms_deg"] <= 1.1 * stored["rotation_rms_deg"], (refined, stored)
+    m_on = depth_metrics(on.depth, b.gt_depth)
+    m_off = depth_metrics(off.depth, b.gt_depth)
+    assert m_on["gt_mae_mm"] < 0.5 * m_off["gt_mae_mm"], (m_on, m_off)
+    assert abs(m_on["gt_bias_mm"]) < abs(m_off["gt_bias_mm"])
+
+
+def test_flow_jacobian_matches_projection_jacobian():
+    from hndr_classic.explicit.model import FrameGeometry
+    from hndr_classic.geometry.pose import so3_exp
+    from hndr_classic.geometry.projection import (
+        pixel_grid,
+        project_jacobian_pose,
+        transform_points,
+        unproject,
+    )
+
+    K = np.array([[390.0, 0, 180], [0, 395, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = so3_exp([0.001, -0.002, 0.0005])
+    T[:3, 3] = [3e-3, -2e-3, 5e-4]
+    rng = np.random.default_rng(0)
+    z = 0.3 + 0.2 * rng.random((48, 36))
+    fg = FrameGeometry.from_pose(1, K, T, K)
+    a = fg.rays(z.shape)
+    h = [(z * a[r] + fg.k[r]).astype(np.float32) for r in range(3)]
+    du, dv = P.flow_jacobian_pose(*h, K)
+    pq = transform_points(T, unproject(pixel_grid(z.shape).reshape(-1, 2), z.ravel(), K))
+    J = project_jacobian_pose(pq, K)
+    for k in range(6):
+        np.testing.assert_allclose(du[k].ravel(), J[:, 0, k], rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(dv[k].ravel(), J[:, 1, k], rtol=1e-4, atol=1e-3)

@@ -341,9 +341,9 @@ def test_truncated_member_data(tmp_path, tiny_bundle_members):
             if item.filename == "img_1.npy":
                 data = data[:-100]
             zout.writestr(item, data)
-    with load_bundle(out) as b:  # headers are fine; data is read lazily
-        with pytest.raises(BundleError, match="img_1.*truncated"):
-            b.image(1)
+    # the header's declared size is checked against the member's size at load
+    with pytest.raises(BundleError, match="img_1: truncated"):
+        load_bundle(out)
 
 
 def test_invalid_depth_is_masked_with_counting_warning(tmp_path, tiny_bundle_members):

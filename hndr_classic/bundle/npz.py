@@ -9,14 +9,43 @@ allow-list unpickler of :mod:`hndr_classic.bundle.safe_pickle`.
 
 from __future__ import annotations
 
+import io
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hndr_classic.bundle.safe_pickle import safe_loads
-from hndr_classic.errors import BundleError
+from hndr_classic.bundle.safe_pickle import MAX_PICKLE_BYTES, safe_loads
+from hndr_classic.errors import BundleError, fmt_path
+
+#: Largest member (uncompressed) the reader accepts: a full-resolution 1920x1440
+#: float32 map is 11 MB, so this only stops crafted or runaway files.
+MAX_MEMBER_BYTES = 256 << 20
+#: Largest ``.npy`` header accepted (numpy writes under 200 bytes; its own limit is 10k).
+MAX_HEADER_BYTES = 10_000
+
+
+def _one_line(exc: BaseException) -> str:
+    """First line of an exception message, for one-line errors."""
+    text = str(exc).strip().splitlines()
+    return text[0][:200] if text else type(exc).__name__
+
+
+def _check_declared_size(key: str, hdr: "MemberHeader", data_bytes: int) -> tuple[int, int]:
+    """Element count and byte size the header declares, refused when the member does
+    not hold that many bytes (checked before allocating)."""
+    count = 1
+    for s in hdr.shape:
+        count *= s  # Python ints: no wrap-around to 0 as with np.prod
+    nbytes = count * hdr.dtype.itemsize
+    if nbytes > data_bytes:
+        raise BundleError(
+            f"{key}: truncated or inconsistent member (header declares {nbytes} bytes "
+            f"of data, the member holds {max(data_bytes, 0)})"
+        )
+    return count, nbytes
 
 
 @dataclass(frozen=True)
@@ -44,18 +73,25 @@ class NpzReader:
 
     def __init__(self, path):
         self.path = Path(path)
-        if not self.path.exists():
-            raise BundleError(f"{self.path}: file not found")
-        if not self.path.is_file():
-            raise BundleError(f"{self.path}: not a file")
+        name = fmt_path(self.path)
+        try:
+            exists, is_file = self.path.exists(), self.path.is_file()
+        except (OSError, ValueError) as exc:  # name too long, NUL byte, ...
+            raise BundleError(f"{name}: cannot access ({_one_line(exc)})") from None
+        if not exists:
+            raise BundleError(f"{name}: file not found")
+        if not is_file:
+            raise BundleError(f"{name}: not a file")
         try:
             self._zip = zipfile.ZipFile(self.path, "r")
         except zipfile.BadZipFile:
             raise BundleError(
-                f"{self.path}: not a valid .npz (not a zip archive, or truncated)"
+                f"{name}: not a valid .npz (not a zip archive, or truncated)"
             ) from None
         except OSError as exc:
-            raise BundleError(f"{self.path}: cannot open ({exc})") from None
+            raise BundleError(f"{name}: cannot open ({exc.strerror or _one_line(exc)})") from None
+        except Exception as exc:  # crafted central directory: ValueError, struct.error...
+            raise BundleError(f"{name}: corrupt zip directory ({_one_line(exc)})") from None
         self._names = {}
         for name in self._zip.namelist():
             key = name[:-4] if name.endswith(".npy") else name
@@ -78,33 +114,92 @@ class NpzReader:
     def __contains__(self, key: str) -> bool:
         return key in self._names
 
-    def _open(self, key: str):
+    def _info(self, key: str) -> zipfile.ZipInfo:
         if key not in self._names:
-            raise BundleError(f"{key}: missing from {self.path.name}")
-        try:
-            return self._zip.open(self._names[key])
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise BundleError(f"{key}: unreadable member ({exc})") from None
+            raise BundleError(f"{key}: missing from {self.path.name!r}")
+        info = self._zip.getinfo(self._names[key])
+        if info.flag_bits & 0x1:
+            raise BundleError(f"{key}: encrypted zip member (not supported)")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise BundleError(
+                f"{key}: unsupported zip compression method {info.compress_type} "
+                "(only stored and deflated)"
+            )
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise BundleError(
+                f"{key}: member of {info.file_size} bytes exceeds the limit of "
+                f"{MAX_MEMBER_BYTES} bytes"
+            )
+        return info
 
-    @staticmethod
-    def _read_header(f, key: str) -> MemberHeader:
+    def _open(self, key: str):
+        info = self._info(key)
         try:
-            version = np.lib.format.read_magic(f)
+            return self._zip.open(info)
+        except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError,
+                RuntimeError) as exc:
+            raise BundleError(f"{key}: unreadable member ({_one_line(exc)})") from None
+
+    def _read_header(self, f, key: str) -> tuple[MemberHeader, int]:
+        """Parse the ``.npy`` header of an open member; return it and the number of
+        data bytes the member holds after it.
+
+        Sizes are checked before anything is allocated: the header length against
+        :data:`MAX_HEADER_BYTES` and the member's size, the declared array size
+        (computed with Python integers, so it cannot wrap) against the bytes that
+        follow the header.
+        """
+        file_size = self._info(key).file_size
+        prefix = f.read(8)
+        if len(prefix) < 8 or prefix[:6] != b"\x93NUMPY":
+            raise BundleError(f"{key}: not a valid .npy member (bad magic bytes)")
+        major = prefix[6]
+        if major not in (1, 2, 3):
+            raise BundleError(f"{key}: unsupported .npy version {major}.{prefix[7]}")
+        len_bytes = f.read(2 if major == 1 else 4)
+        if len(len_bytes) != (2 if major == 1 else 4):
+            raise BundleError(f"{key}: truncated .npy header")
+        hlen = int.from_bytes(len_bytes, "little")
+        start = 8 + len(len_bytes)
+        if hlen > MAX_HEADER_BYTES or start + hlen > file_size:
+            raise BundleError(
+                f"{key}: .npy header length {hlen} is implausible for a member of "
+                f"{file_size} bytes"
+            )
+        text = f.read(hlen)
+        if len(text) != hlen:
+            raise BundleError(f"{key}: truncated .npy header")
+        try:
+            fp = io.BytesIO(prefix + len_bytes + text)
+            version = np.lib.format.read_magic(fp)
             if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(
+                    fp, max_header_size=MAX_HEADER_BYTES)
             else:
-                raise ValueError(f"unsupported .npy version {version}")
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(
+                    fp, max_header_size=MAX_HEADER_BYTES)
         except Exception as exc:
-            raise BundleError(f"{key}: not a valid .npy member ({exc})") from None
-        return MemberHeader(tuple(int(s) for s in shape), np.dtype(dtype), bool(fortran))
+            # numpy's messages run over several lines (one advises allow_pickle=True);
+            # keep the first sentence.
+            raise BundleError(f"{key}: not a valid .npy header ({_one_line(exc)})") from None
+        if not isinstance(shape, tuple) or len(shape) > 8:
+            raise BundleError(f"{key}: .npy shape {shape!r} is not a short tuple")
+        if not all(type(s) is int for s in shape) or any(s < 0 for s in shape):
+            raise BundleError(f"{key}: .npy shape {shape!r} has negative or non-integer sizes")
+        dtype = np.dtype(dtype)
+        if dtype.names is not None or dtype.subdtype is not None or dtype.kind not in "biufcSUO":
+            raise BundleError(f"{key}: unsupported dtype {dtype} (structured or not numeric)")
+        hdr = MemberHeader(tuple(shape), dtype, bool(fortran))
+        return hdr, file_size - start - hlen
 
     def header(self, key: str) -> MemberHeader:
         """Shape and dtype of member ``key`` without reading its data."""
         if key not in self._headers:
             with self._open(key) as f:
-                self._headers[key] = self._read_header(f, key)
+                hdr, data_bytes = self._read_header(f, key)
+                if not hdr.dtype.hasobject:
+                    _check_declared_size(key, hdr, data_bytes)
+                self._headers[key] = hdr
         return self._headers[key]
 
     def array(self, key: str) -> np.ndarray:
@@ -113,15 +208,15 @@ class NpzReader:
         Raises
         ------
         BundleError
-            If the member holds objects, is truncated or corrupt.
+            If the member holds objects, declares more data than it holds, is
+            truncated or corrupt.
         """
         try:
             with self._open(key) as f:
-                hdr = self._read_header(f, key)
+                hdr, data_bytes = self._read_header(f, key)
                 if hdr.dtype.hasobject:
                     raise BundleError(f"{key}: holds Python objects, expected a numeric array")
-                count = int(np.prod(hdr.shape, dtype=np.int64))
-                nbytes = count * hdr.dtype.itemsize
+                count, nbytes = _check_declared_size(key, hdr, data_bytes)
                 buf = bytearray(nbytes)
                 view = memoryview(buf)
                 got = 0
@@ -134,8 +229,10 @@ class NpzReader:
                     raise BundleError(
                         f"{key}: truncated data ({got} of {nbytes} bytes)"
                     )
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise BundleError(f"{key}: corrupt member ({exc})") from None
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+            raise BundleError(f"{key}: corrupt member ({_one_line(exc)})") from None
+        except MemoryError:
+            raise BundleError(f"{key}: not enough memory to load the member") from None
         arr = np.frombuffer(buf, dtype=hdr.dtype, count=count)
         order = "F" if hdr.fortran_order else "C"
         return arr.reshape(hdr.shape, order=order)
@@ -148,12 +245,15 @@ class NpzReader:
         """
         try:
             with self._open(key) as f:
-                hdr = self._read_header(f, key)
-                data = f.read()
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise BundleError(f"{key}: corrupt member ({exc})") from None
-        if not hdr.dtype.hasobject:
-            raise BundleError(f"{key}: expected a pickled object, found dtype {hdr.dtype}")
+                hdr, _ = self._read_header(f, key)
+                if not hdr.dtype.hasobject:
+                    raise BundleError(
+                        f"{key}: expected a pickled object, found dtype {hdr.dtype}")
+                # never read more than the unpickler accepts (a small pickle can be
+                # followed by gigabytes of padding)
+                data = f.read(MAX_PICKLE_BYTES + 1)
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+            raise BundleError(f"{key}: corrupt member ({_one_line(exc)})") from None
         obj = safe_loads(data, key)
         if isinstance(obj, np.ndarray):
             if obj.shape == ():

@@ -8,13 +8,14 @@ and keeps images on disk: :meth:`Bundle.image` reads one uint8 frame at a time, 
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from hndr_classic.bundle.npz import NpzReader
-from hndr_classic.errors import BundleError, HndrError
+from hndr_classic.errors import BundleError, HndrError, fmt_path
 from hndr_classic.geometry.camera import (
     depth_grid_intrinsics,
     opencv_from_arkit,
@@ -23,6 +24,22 @@ from hndr_classic.geometry.camera import (
 from hndr_classic.geometry.pose import check_rigid, invert_rigid, relative_pose
 
 INFO_KEYS = ("timestamp", "euler_angles", "world_pose", "intrinsics", "world_to_camera")
+
+# Physical plausibility bounds, checked at load so that absurd values (a crafted 1e30
+# focal length or translation) are refused here instead of overflowing in a solver.
+#: Largest camera translation from the ARKit world origin, metres.
+MAX_TRANSLATION_M = 1.0e4
+#: Largest focal length or principal-point coordinate, pixels.
+MAX_INTRINSIC_PX = 1.0e6
+#: Largest |timestamp|, seconds.
+MAX_TIMESTAMP_S = 1.0e7
+#: Phone depth beyond this is implausible (LiDAR reaches ~5 m) and is masked.
+MAX_DEPTH_M = 1.0e3
+#: Most frames, and most bytes of decoded depth + confidence held at once.
+MAX_FRAMES = 10_000
+MAX_DEPTH_STACK_BYTES = 1 << 30
+
+_FRAME_KEY = re.compile(r"^(img|depth|conf|info)_(0|[1-9][0-9]{0,8})$", re.ASCII)
 
 
 class DepthMaskedWarning(UserWarning):
@@ -65,7 +82,7 @@ class FrameInfo:
 def _as_matrix(value, shape, key, field) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise BundleError(f"{key}: '{field}' is not numeric") from None
     if arr.shape != shape:
         raise BundleError(f"{key}: '{field}' has shape {arr.shape}, expected {shape}")
@@ -89,17 +106,29 @@ def parse_info(obj: object, key: str) -> FrameInfo:
     if missing:
         raise BundleError(f"{key}: missing field(s) {', '.join(missing)}")
     try:
-        timestamp = float(np.asarray(obj["timestamp"]).reshape(()))
-    except (TypeError, ValueError):
+        timestamp = float(np.asarray(obj["timestamp"], dtype=np.float64).reshape(()))
+    except (TypeError, ValueError, OverflowError):
         raise BundleError(f"{key}: 'timestamp' is not a number") from None
     if not np.isfinite(timestamp):
         raise BundleError(f"{key}: 'timestamp' is not finite")
+    if abs(timestamp) > MAX_TIMESTAMP_S:
+        raise BundleError(f"{key}: 'timestamp' {timestamp:.3g} s is implausible")
     euler = _as_matrix(obj["euler_angles"], (3,), key, "euler_angles")
     world_pose = _as_matrix(obj["world_pose"], (4, 4), key, "world_pose")
     K = _as_matrix(obj["intrinsics"], (3, 3), key, "intrinsics")
     w2c = _as_matrix(obj["world_to_camera"], (4, 4), key, "world_to_camera")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise BundleError(f"{key}: 'intrinsics' has non-positive focal length")
+    if np.abs(K[:2, :3]).max() > MAX_INTRINSIC_PX:
+        raise BundleError(
+            f"{key}: 'intrinsics' has a focal length or principal point beyond "
+            f"{MAX_INTRINSIC_PX:.0e} px"
+        )
+    for field, T in (("world_to_camera", w2c), ("world_pose", world_pose)):
+        if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M:
+            raise BundleError(
+                f"{key}: '{field}' translation beyond {MAX_TRANSLATION_M:.0e} m"
+            )
     try:
         check_rigid(w2c, f"{key}: 'world_to_camera'")
     except HndrError as exc:
@@ -269,7 +298,7 @@ def load_bundle(path, *, warn: bool = True) -> Bundle:
 
 
 def _load(reader: NpzReader, warn: bool) -> Bundle:
-    name = reader.path.name
+    name = fmt_path(reader.path.name)
     if "num_frames" not in reader:
         raise BundleError(f"num_frames: missing from {name}")
     nf = reader.array("num_frames")
@@ -278,6 +307,8 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
     num_frames = int(nf.reshape(()))
     if num_frames < 1:
         raise BundleError(f"num_frames: must be at least 1, got {num_frames}")
+    if num_frames > MAX_FRAMES:
+        raise BundleError(f"num_frames: {num_frames} exceeds the limit of {MAX_FRAMES}")
     for i in range(num_frames):
         # name the first missing frame key rather than only the count mismatch
         if f"info_{i}" not in reader:
@@ -313,14 +344,25 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         _check_header(reader, f"img_{i}", np.uint8, shape=(*image_shape, 3))
         _check_header(reader, f"depth_{i}", np.float32, shape=depth_shape)
         _check_header(reader, f"conf_{i}", np.uint8, shape=depth_shape)
-    extra_img = [k for k in reader.keys() if k.startswith("img_") and k[4:].isdigit()
-                 and int(k[4:]) >= num_frames]
+    # ASCII digits only: str.isdigit() accepts '²', which int() then rejects
+    extra_img = [k for k in reader.keys() if (m := _FRAME_KEY.match(k))
+                 and m.group(1) == "img" and int(m.group(2)) >= num_frames]
     if extra_img:
         raise BundleError(
             f"num_frames: says {num_frames} but the file also holds {extra_img[0]}"
         )
     H, W = image_shape
     h, w = depth_shape
+    if min(H, W) < 2 or min(h, w) < 2:
+        raise BundleError(
+            f"img_0/depth_0: image {image_shape} and depth {depth_shape} must be at "
+            "least 2x2"
+        )
+    if num_frames * h * w * 5 > MAX_DEPTH_STACK_BYTES:
+        raise BundleError(
+            f"depth_0: {num_frames} depth maps of {depth_shape} exceed the limit of "
+            f"{MAX_DEPTH_STACK_BYTES >> 20} MiB"
+        )
     if abs(H / h - W / w) > 1e-9:
         raise BundleError(
             f"depth_0: shape {depth_shape} does not share the image's aspect ratio {image_shape}"
@@ -335,10 +377,13 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
     masked_frames = 0
     for i in range(num_frames):
         d = reader.array(f"depth_{i}").astype(np.float32, copy=True)
-        bad = ~np.isfinite(d) | (d <= 0)
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(d) | (d <= 0) | (d > MAX_DEPTH_M)
         nbad = int(bad.sum())
         if nbad == d.size:
-            raise BundleError(f"depth_{i}: no valid depth value (all NaN, inf or <= 0)")
+            raise BundleError(
+                f"depth_{i}: no valid depth value (all NaN, inf, <= 0 or > {MAX_DEPTH_M:g} m)"
+            )
         if nbad:
             d[bad] = np.nan
             masked += nbad
@@ -350,7 +395,8 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
     bundle.masked_depth_pixels = masked
     if masked and warn:
         warnings.warn(
-            f"{name}: masked {masked} invalid phone-depth pixel(s) (NaN, inf or <= 0) "
+            f"{name}: masked {masked} invalid phone-depth pixel(s) (NaN, inf, <= 0 or "
+            f"> {MAX_DEPTH_M:g} m) "
             f"in {masked_frames} frame(s)",
             DepthMaskedWarning,
             stacklevel=3,
@@ -360,7 +406,8 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
     if "gt_depth" in reader:
         _check_header(reader, "gt_depth", np.float32, shape=image_shape)
         gt = reader.array("gt_depth").copy()
-        gt[~np.isfinite(gt) | (gt <= 0)] = np.nan
+        with np.errstate(invalid="ignore"):
+            gt[~np.isfinite(gt) | (gt <= 0) | (gt > MAX_DEPTH_M)] = np.nan
         bundle.gt_depth = gt
     if "gt_world_to_camera" in reader:
         hdr = reader.header("gt_world_to_camera")

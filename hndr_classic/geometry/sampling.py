@@ -94,6 +94,19 @@ def bilinear_sample(
     return out.reshape(*lead, image.shape[2]), valid.reshape(lead)
 
 
+def _clip_coords(q: np.ndarray, n: int) -> np.ndarray:
+    """Clip coordinates to ``[0, n - 1]``; NaN goes to 0 and infinities to the ends.
+
+    ``np.clip`` keeps NaN, and NaN cast to an integer index is -2**31 (an
+    out-of-bounds read): a non-finite pose or depth must not become one.
+    """
+    q = np.clip(q, 0.0, n - 1.0)
+    bad = np.isnan(q)
+    if bad.any():
+        q = np.where(bad, 0.0, q).astype(q.dtype, copy=False)
+    return q
+
+
 def bilinear_interpolate(image: np.ndarray, uq: np.ndarray, vq: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of a single-channel float image, replicate border.
 
@@ -111,8 +124,8 @@ def bilinear_interpolate(image: np.ndarray, uq: np.ndarray, vq: np.ndarray) -> n
     values : (...) array, float32 unless ``image`` is float64
     """
     H, W = image.shape
-    u = np.clip(uq, 0.0, W - 1.0)
-    v = np.clip(vq, 0.0, H - 1.0)
+    u = _clip_coords(uq, W)
+    v = _clip_coords(vq, H)
     u0 = np.minimum(u.astype(np.int32), W - 2)
     v0 = np.minimum(v.astype(np.int32), H - 2)
     fu = u - u0
@@ -143,8 +156,8 @@ def bilinear_interpolate_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray)
     value, d_du, d_dv : (H, W) arrays (float32 for float32 input)
     """
     H, W = image.shape
-    u = np.clip(uq, 0.0, W - 1.0)
-    v = np.clip(vq, 0.0, H - 1.0)
+    u = _clip_coords(uq, W)
+    v = _clip_coords(vq, H)
     u0 = np.minimum(u.astype(np.int32), W - 2)
     v0 = np.minimum(v.astype(np.int32), H - 2)
     fu = u - u0

@@ -16,6 +16,61 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from hndr_classic.errors import HndrError, fmt_path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.resolve() == b.resolve():
+            return True
+        return a.exists() and b.exists() and os.path.samefile(a, b)  # hard links too
+    except (OSError, ValueError):
+        return False
+
+
+def refuse_overwrite(out, inputs, what: str = "--out") -> None:
+    """Refuse an output path that is (or resolves to, or is a hard link of) an input.
+
+    Writing ``hndr refine x.npz --out x.npz`` would replace the bundle with the
+    result. Outputs are written atomically, so the input is only gone once the new
+    file is complete: this check is the only thing that stops it.
+
+    Parameters
+    ----------
+    out : path-like
+        The output file.
+    inputs : iterable of path-like or None
+        Files the command reads (``None`` entries are skipped).
+    what : str
+        Option named in the message.
+
+    Raises
+    ------
+    HndrError
+    """
+    out = Path(out)
+    for p in inputs:
+        if p is not None and _same_file(out, Path(p)):
+            raise HndrError(
+                f"{what}: {fmt_path(out)} is an input of this command; refusing to "
+                "overwrite it"
+            )
+
+
+def refuse_inside(out_dir, path, what: str = "--out") -> Path:
+    """Resolve ``path`` and refuse it unless it lies inside ``out_dir``.
+
+    Names derived from input paths (a folder called ``..``) must never move an
+    output outside the folder the user named.
+    """
+    root = Path(out_dir).resolve()
+    target = Path(path).resolve()
+    if target != root and root not in target.parents:
+        raise HndrError(
+            f"{what}: refusing to write {fmt_path(path)}, which is outside {fmt_path(out_dir)}"
+        )
+    return Path(path)
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
@@ -30,6 +85,10 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         Suffix of the temporary file (some writers pick a format from it).
     """
     path = Path(path)
+    if path.is_dir():
+        raise HndrError(f"{fmt_path(path)}: is a folder, expected a file name")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise HndrError(f"{fmt_path(path.parent)}: is a file, cannot hold {path.name!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.name}.", suffix=suffix if suffix is not None else ".tmp",

@@ -231,8 +231,8 @@ def test_cli_masked_depth_warning_is_one_line(capsys, tmp_path):
     r = run_subprocess("inspect", p, "--json")  # the real stderr, one line
     assert r.returncode == 0
     assert r.stderr.strip().splitlines() == [
-        "warning: masked.npz: masked 4 invalid phone-depth pixel(s) (NaN, inf or <= 0) "
-        "in 1 frame(s)"
+        "warning: masked.npz: masked 4 invalid phone-depth pixel(s) (NaN, inf, <= 0 or "
+        "> 1000 m) in 1 frame(s)"
     ]
 
 

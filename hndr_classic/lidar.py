@@ -70,7 +70,11 @@ def parse_frame_spec(spec: str | None, num_frames: int) -> list[int] | None:
             return list(range(0, num_frames, k))
         if ":" in spec:
             a, b = spec.split(":", 1)
-            return list(range(int(a or 0), int(b or num_frames)))
+            start, stop = int(a or 0), int(b or num_frames)
+            if start < 0 or stop < 0:
+                raise HndrError(f"frames: {spec!r} has a negative frame index")
+            # clamp before building the list: '1:100000000000' must not allocate it
+            return list(range(min(start, num_frames), min(stop, num_frames)))
         return [int(x) for x in spec.split(",") if x.strip()]
     except ValueError:
         raise HndrError(
@@ -243,6 +247,9 @@ def refine_zavg(bundle: Bundle, request: RefineRequest | None = None) -> DepthRe
     """
     request = request or RefineRequest()
     t0 = time.perf_counter()
+    if request.frames is not None and not [i for i in request.frames if i != 0]:
+        # as classic and evaluate do: an empty selection is a mistake, not "frame 0"
+        raise HndrError("frames: no query frame selected")
     frames = None if request.frames is None else sorted(set(request.frames) | {0})
     low, coverage = z_avg_lowres(bundle, frames)
     depth = upsample_depth(low, bundle.image_shape)

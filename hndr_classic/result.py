@@ -9,6 +9,7 @@ writes it as an ``.npz`` with the keys ``depth``, ``confidence``, ``method``,
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from hndr_classic.atomic import write_npz
 from hndr_classic.bundle.npz import NpzReader
-from hndr_classic.errors import HndrError
+from hndr_classic.errors import HndrError, fmt_path
 
 
 @dataclass
@@ -119,20 +120,43 @@ def load_depth_file(path) -> np.ndarray:
         If the file is missing, unreadable, or holds no 2-D ``depth``.
     """
     path = Path(path)
-    if not path.exists():
-        raise HndrError(f"{path}: file not found")
-    if path.suffix == ".npz":
+    name = fmt_path(path)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(6)
+    except FileNotFoundError:
+        raise HndrError(f"{name}: file not found") from None
+    except OSError as exc:
+        raise HndrError(f"{name}: cannot read ({exc.strerror or exc})") from None
+    # By content, not by name: a refine output renamed to depth.bin is still a zip.
+    if magic[:4] == b"PK\x03\x04" or magic[:4] == b"PK\x05\x06":
         with NpzReader(path) as r:
             if "depth" not in r:
-                raise HndrError(f"depth: missing from {path.name}")
+                raise HndrError(f"depth: missing from {fmt_path(path.name)}")
             depth = r.array("depth")
-    else:
+    elif magic == b"\x93NUMPY":
         try:
-            depth = np.load(path, allow_pickle=False)
+            with open(path, "rb") as f:
+                depth = np.load(f, allow_pickle=False)
+        except MemoryError:
+            raise HndrError(f"{name}: too large to load") from None
         except ValueError as exc:
-            raise HndrError(f"{path}: not a plain numeric .npy array ({exc})") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else "invalid"
+            raise HndrError(f"{name}: not a plain numeric .npy array ({first})") from None
         except Exception as exc:
-            raise HndrError(f"{path}: cannot read ({exc})") from None
+            raise HndrError(f"{name}: cannot read ({type(exc).__name__})") from None
+    else:
+        raise HndrError(f"{name}: neither a .npy array nor a refine output .npz")
     if depth.ndim != 2 or depth.dtype.kind not in "fiu":
         raise HndrError(f"depth: expected a 2-D numeric array, got {depth.dtype} {depth.shape}")
+    if min(depth.shape) < 1:
+        raise HndrError(f"depth: empty array of shape {depth.shape}")
+    if depth.dtype.kind in "iu":
+        finite = depth[depth > 0]
+        if finite.size and float(np.median(finite)) > 100:
+            warnings.warn(
+                f"{fmt_path(path.name)}: integer depth with median {float(np.median(finite)):g}; "
+                "depth is read as metres (millimetres? divide by 1000 first)",
+                stacklevel=2,
+            )
     return depth.astype(np.float32)

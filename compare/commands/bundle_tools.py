@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hndr_classic.atomic import refuse_overwrite
 from hndr_classic.bundle import load_bundle
+from hndr_classic.errors import HndrError
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
 from hndr_classic.metrics import depth_metrics
@@ -95,6 +97,7 @@ def _cmd_refine(args) -> int:
     from compare.methods import get_method
     from hndr_classic.viz import save_depth_pngs
 
+    refuse_overwrite(args.out, [args.bundle, args.config])
     spec = get_method(args.method)
     run = spec.load()
     bundle = load_bundle(args.bundle)
@@ -109,6 +112,12 @@ def _cmd_refine(args) -> int:
         progress=not args.quiet,
     )
     result = run(bundle, request)
+    if not np.isfinite(result.depth).any():
+        # a diverged run or a NaN checkpoint: an all-NaN map is not a result
+        raise HndrError(
+            f"{result.method}: the refined depth is NaN or infinite everywhere "
+            "(diverged, or a corrupt checkpoint); nothing written"
+        )
     save_result(args.out, result)
     if args.save_png:
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],

@@ -37,8 +37,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from hndr_classic.atomic import refuse_inside
 from hndr_classic.bundle import Frame, parse_info, write_bundle
-from hndr_classic.errors import BundleError, HndrError
+from hndr_classic.bundle.reader import MAX_DEPTH_M
+from hndr_classic.errors import BundleError, HndrError, fmt_path
 from hndr_classic.progress import progress_bar
 
 #: Landscape luma plane (rows, cols) of ``image*.bin``.
@@ -361,7 +363,19 @@ def encode_conf(conf: np.ndarray) -> bytes:
 # --------------------------------------------------------------------------- folders
 def natural_key(name: str) -> list:
     """Sort key that orders ``image2`` before ``image10``."""
-    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
+    # ASCII digits only: '²'.isdigit() is True but int('²') raises
+    return [int(p) if p.isascii() and p.isdigit() else p.lower()
+            for p in re.split(r"([0-9]+)", name)]
+
+
+def safe_folder_name(name: str) -> str:
+    """An output folder name derived from an input folder's name: one path component,
+    never ``.``/``..``, no separators, NUL or control characters."""
+    cleaned = "".join(c if c.isprintable() and c not in '/\\\0' else "_" for c in name)
+    cleaned = cleaned.strip()
+    if cleaned in ("", ".", "..") or set(cleaned) == {"."}:
+        return "bundle"
+    return cleaned[:200]
 
 
 def _frame_files(folder: Path, prefix: str) -> dict[str, Path]:
@@ -446,7 +460,10 @@ def discover_bundles(root) -> list[RawBundle]:
     bundles : list of RawBundle
         In natural order of folder names.
     """
+    # resolve: 'ROOT/sub/..' must be named after the folder it is, not '..'
     root = Path(root)
+    if root.exists():
+        root = root.resolve()
     if not root.exists():
         raise FileNotFoundError(2, "No such file or directory", str(root))
     if not root.is_dir():
@@ -538,6 +555,14 @@ def _frames(raw: RawBundle, t0: float, keep: dict) -> Iterator[Frame]:
             img = decode_image(np.fromfile(fr["image"], dtype=np.uint8), str(fr["image"]))
             info, depth = decode_depth(_read_exact(fr["depth"], DEPTH_BYTES), str(fr["depth"]))
             conf = decode_conf(_read_exact(fr["conf"], CONF_BYTES), str(fr["conf"]))
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(depth) & (depth > 0) & (depth <= MAX_DEPTH_M)
+            if not ok.any():
+                # load_bundle would refuse the result: refuse before writing it
+                raise BundleError(
+                    f"{fmt_path(fr['depth'])}: no valid depth value (all NaN, inf, <= 0 "
+                    f"or > {MAX_DEPTH_M:g} m)"
+                )
             if i in (0, last):
                 # Keep a small copy for the preview; the full frame is dropped.
                 keep[i] = (img[::4, ::4].copy(), depth.copy(), conf.copy())
@@ -600,7 +625,7 @@ def import_bundle(raw: RawBundle, out_dir, *, progress: bool = True,
     """
     infos = validate_raw_bundle(raw)
     t0 = infos[0]["timestamp"]
-    dest = Path(out_dir) / raw.name
+    dest = refuse_inside(out_dir, Path(out_dir) / safe_folder_name(raw.name))
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / ("info_bundle.npz" if raw.pose_only else "frame_bundle.npz")
     keep: dict = {}

@@ -12,11 +12,11 @@ alternative are listed in ``docs/neural-solver.md``.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from hndr_classic.jsonfile import read_json
 from hndr_classic.errors import ConfigError
 
 
@@ -419,12 +419,7 @@ def load_config(preset: str | None = None, config_path: str | Path | None = None
     file_values = None
     if config_path is not None:
         path = Path(config_path)
-        if not path.exists():
-            raise ConfigError(f"{path}: config file not found")
-        try:
-            file_values = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{path}: not a valid JSON config ({exc})") from None
+        file_values = read_json(path, "config file")
         if not isinstance(file_values, dict):
             raise ConfigError(f"{path}: expected a JSON object of config fields")
         if preset is None and "preset" in file_values:

@@ -33,7 +33,7 @@ def _one_line(exc: BaseException) -> str:
     return text[0][:200] if text else type(exc).__name__
 
 
-def _check_declared_size(key: str, hdr: "MemberHeader", data_bytes: int) -> tuple[int, int]:
+def _check_declared_size(key: str, hdr: MemberHeader, data_bytes: int) -> tuple[int, int]:
     """Element count and byte size the header declares, refused when the member does
     not hold that many bytes (checked before allocating)."""
     count = 1

@@ -11,11 +11,11 @@ ablations).
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from hndr_classic.errors import ConfigError
+from hndr_classic.jsonfile import read_json
 
 
 @dataclass
@@ -206,6 +206,22 @@ _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_ma
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0}
 
+#: Upper bounds: beyond them a value is a typo or an attack (iterations 1e9, a patch
+#: of 10^6 pixels, weights of 1e308), which would run for days or exhaust memory.
+_MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
+        "alpha": 1e6, "robust_scale": 1e6, "smooth_weight": 1e9, "smooth_edge_tau": 10.0,
+        "smooth_min_weight": 1.0, "conf_prior_weight": 1e6, "conf_kappa": 1e6,
+        "min_level_width": 100_000, "max_levels": 16, "max_step_px": 1000.0,
+        "lm_damping": 1e9, "cg_tol": 1.0, "cg_maxiter": 100_000,
+        "search_max_width": 100_000, "search_candidates": 1024,
+        "search_window_px": 10_000.0, "search_margin_m": 10.0, "search_frames": 10_000,
+        "search_accept": 1e6, "search_alpha": 1e6, "search_shift_px": 64,
+        "search_min_range_m": 100.0, "max_frames_per_pass": 100_000,
+        "fine_max_frames": 100_000, "fine_level_pixels": 1_000_000_000, "border_px": 10_000,
+        "exact_sampling_max_pixels": 1_000_000_000, "depth_min_m": 100.0}
+#: Most entries of ``iterations`` and largest entry.
+_MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
+
 
 def _type_name(f) -> str:
     return str(f.type)
@@ -284,6 +300,16 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
     for key, lo in _MIN_INT.items():
         if getattr(cfg, key) < lo:
             raise ConfigError(f"{key}: must be >= {lo}, got {getattr(cfg, key)}")
+    for key, hi in _MAX.items():
+        v = getattr(cfg, key, None)
+        if v is not None and v > hi:
+            raise ConfigError(f"{key}: must be <= {hi:g}, got {v:.6g}")
+    its = getattr(cfg, "iterations", None)
+    if its is not None and (len(its) > _MAX_ITER_LEVELS or max(its) > _MAX_ITERATIONS):
+        raise ConfigError(
+            f"iterations: at most {_MAX_ITER_LEVELS} levels of at most {_MAX_ITERATIONS} "
+            f"each, got {len(its)} levels, max {max(its):.6g}"
+        )
     if not 0 < cfg.conf_min <= 1:
         raise ConfigError(f"conf_min: must be in (0, 1], got {cfg.conf_min}")
     if cfg.search_alpha is not None and not 0 <= cfg.search_alpha < float("inf"):
@@ -336,12 +362,7 @@ def load_config(path=None, overrides: dict | None = None) -> ClassicConfig:
     cfg = ClassicConfig()
     if path is not None:
         p = Path(path)
-        if not p.exists():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            values = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        values = read_json(p, "config file")
         cfg = apply_fields(cfg, values, str(p.name))
     if overrides:
         cfg = apply_fields(cfg, dict(overrides), "overrides")

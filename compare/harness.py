@@ -394,6 +394,61 @@ def describe_bundle(path) -> dict:
         }
 
 
+def _describe_child(paths: list[str], conn) -> None:
+    _die_with_parent()
+    for p in paths:
+        try:
+            conn.send(("ok", describe_bundle(p)))
+        except HndrError as exc:
+            conn.send(("failed", str(exc)))
+        except BaseException as exc:  # noqa: BLE001 - reported, never lost
+            msg = (str(exc).strip().splitlines() or [""])[0][:200]
+            conn.send(("failed", f"{type(exc).__name__}: {msg}"))
+    conn.close()
+
+
+def describe_bundles_isolated(paths, timeout_s: float | None = None) -> list[dict | str]:
+    """:func:`describe_bundle` of every path in a spawn child process.
+
+    Validation parses untrusted files; if it crashes (a segfault in a library,
+    an out-of-memory kill) only the child dies. The crashing bundle is recorded and
+    a fresh child validates the rest.
+
+    Returns
+    -------
+    outcomes : list of dict or str
+        Per path, the bundle info, or the one-line reason it failed validation.
+    """
+    ctx = mp.get_context("spawn")
+    todo = [str(p) for p in paths]
+    out: list[dict | str] = []
+    while todo:
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_describe_child, args=(todo, send), daemon=True)
+        proc.start()
+        send.close()
+        got = 0
+        try:
+            while got < len(todo) and recv.poll(timeout_s):
+                status, value = recv.recv()
+                out.append(value if status == "ok" else str(value))
+                got += 1
+        except EOFError:
+            pass
+        finally:
+            proc.join(5 if got == len(todo) else 0.1)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5)
+        if got < len(todo):  # the child died (or hung) on todo[got]
+            code = proc.exitcode
+            why = ("timed out" if code in (None, -15) else f"exit code {code}")
+            out.append(f"validation crashed ({why})")
+            got += 1
+        todo = todo[got:]
+    return out
+
+
 class Harness:
     """Runs jobs into one output folder, caching finished ones.
 
@@ -417,13 +472,53 @@ class Harness:
         write_json(self.out_dir / "results.json", self.results)
 
     def add_bundles(self, paths) -> list[str]:
-        """Register bundles (validated by loading) and return their keys."""
+        """Register bundles (validated by loading) and return their keys.
+
+        Raises :class:`HndrError` on the first invalid bundle; see
+        :meth:`add_valid_bundles` for a comparison that goes on without it.
+        """
         keys = bundle_keys(paths)
         for key, p in zip(keys, paths):
             info = describe_bundle(p)
             self.results["bundles"][key] = info
             self._fingerprints[key] = info["fingerprint"]
         return keys
+
+    def add_valid_bundles(self, paths) -> tuple[list, list[str], dict[str, dict]]:
+        """Validate bundles (in a child process when ``options.isolate``), register
+        the valid ones and record the others in ``results["failed_bundles"]``.
+
+        Returns
+        -------
+        paths, keys : lists
+            The valid bundles and their keys.
+        failed : dict
+            ``{key: {"path", "error"}}`` of the bundles that failed validation.
+        """
+        paths = list(paths)
+        keys = bundle_keys(paths)
+        if self.options.isolate:
+            outcomes = describe_bundles_isolated(paths, self.options.timeout_s)
+        else:
+            outcomes = []
+            for p in paths:
+                try:
+                    outcomes.append(describe_bundle(p))
+                except HndrError as exc:
+                    outcomes.append(str(exc))
+        failed_all = self.results.setdefault("failed_bundles", {})
+        ok_paths, ok_keys, failed = [], [], {}
+        for key, p, res in zip(keys, paths, outcomes):
+            if isinstance(res, dict):
+                self.results["bundles"][key] = res
+                self._fingerprints[key] = res["fingerprint"]
+                failed_all.pop(key, None)
+                ok_paths.append(p)
+                ok_keys.append(key)
+            else:
+                failed[key] = {"path": str(p), "status": FAILED, "error": res}
+                failed_all[key] = failed[key]
+        return ok_paths, ok_keys, failed
 
     def job_id(self, job: Job) -> str:
         return job.key(self._fingerprints[job.bundle_key])

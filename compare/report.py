@@ -637,6 +637,11 @@ def render_report(out_dir, results: dict, progress: bool = False) -> tuple[str, 
     if missing:
         body.append("<p class='missing'>Not run here: " + "; ".join(
             f"<b>{html.escape(m)}</b> ({html.escape(w)})" for m, w in missing.items()) + "</p>")
+    bad = results.get("failed_bundles") or {}
+    if bad:
+        body.append("<p class='missing'>Bundles that failed validation (not compared): "
+                    + "; ".join(f"<b>{html.escape(k)}</b> ({html.escape(str(r.get('error')))})"
+                                for k, r in bad.items()) + "</p>")
     body += ["<h3>Photometric error (paper Table 1 layout): MAE/MSE, 0–255</h3>",
              md_table_to_html(pe_table(results))]
     gt = gt_table(results)

@@ -170,6 +170,10 @@ def render_table_md(results: dict) -> str:
         a = ABLATIONS[name]
         out += ["", f"## Ablation: {a.title}", "", a.expectation, ""]
         out += ablation_table(results, name)
+    bad = results.get("failed_bundles") or {}
+    if bad:
+        out += ["", "## Bundles that failed validation", ""]
+        out += [f"- {k} ({rec.get('path')}): {rec.get('error')}" for k, rec in bad.items()]
     failed = [r for r in results["runs"].values() if r.get("status") == "failed"]
     if failed:
         out += ["", "## Failed runs", ""]

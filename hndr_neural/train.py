@@ -202,6 +202,31 @@ def cpu_threads(requested: int) -> int:
     return 1 if busy else torch.get_num_threads()
 
 
+def _check_checkpoint_structure(state, path) -> None:
+    """Refuse a checkpoint that is not the dict :meth:`Trainer.state` writes, in one
+    line, before any of it is used (a list, no "model", a non-integer epoch, NaN
+    weights that would silently produce an all-NaN depth map)."""
+    if not isinstance(state, dict):
+        raise HndrError(f"{path}: checkpoint is a {type(state).__name__}, expected a dict")
+    missing = [k for k in ("version", "epoch", "model", "optimizer", "scheduler", "history")
+               if k not in state]
+    if missing:
+        raise HndrError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    epoch = state["epoch"]
+    if type(epoch) is not int or not 0 <= epoch <= 10_000_000:
+        raise HndrError(f"{path}: checkpoint epoch {epoch!r} is not a non-negative integer")
+    for key in ("model", "optimizer", "scheduler"):
+        if not isinstance(state[key], dict):
+            raise HndrError(f"{path}: checkpoint '{key}' is not a state dict")
+    if not isinstance(state["history"], list):
+        raise HndrError(f"{path}: checkpoint 'history' is not a list")
+    for name, t in state["model"].items():
+        if not isinstance(t, torch.Tensor):
+            raise HndrError(f"{path}: checkpoint weight {name!r} is not a tensor")
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise HndrError(f"{path}: checkpoint weight {name!r} has NaN or infinite values")
+
+
 def epoch_generator(seed: int, epoch: int) -> torch.Generator:
     """A CPU generator determined by (seed, epoch) alone, so a resumed run draws
     exactly what the uninterrupted one would."""
@@ -299,6 +324,7 @@ class Trainer:
             state = torch.load(path, map_location=self.device, weights_only=True)
         except Exception as exc:  # corrupt or foreign file: say so in one line
             raise HndrError(f"{path}: cannot read checkpoint ({exc.__class__.__name__})") from None
+        _check_checkpoint_structure(state, path)
         if state.get("version") != CHECKPOINT_VERSION:
             raise HndrError(f"{path}: checkpoint version {state.get('version')} is not supported")
         if state.get("config") != self.cfg.model_dict():
@@ -308,10 +334,14 @@ class Trainer:
             raise ConfigError(f"{path}: checkpoint belongs to another bundle or frame selection")
         if state.get("seed") != self.seed:
             raise ConfigError(f"{path}: checkpoint used seed {state.get('seed')}, not {self.seed}")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.epoch = int(state["epoch"])
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+            raise HndrError(f"{path}: checkpoint does not fit this model ({first})") from None
+        self.epoch = state["epoch"]
         self.history = list(state["history"])
 
     def write_loss_log(self) -> None:

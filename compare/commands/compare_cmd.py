@@ -44,7 +44,14 @@ def run_compare(bundles, out_dir, options: CompareOptions, ablations=(),
         raise HndrError("methods: none of the requested methods can run here ("
                         + "; ".join(f"{m}: {w}" for m, w in missing.items()) + ")")
     harness = Harness(out_dir, options)
-    keys = harness.add_bundles(bundles)
+    # A bundle that fails validation is recorded as failed; the others still run.
+    bundles, keys, failed = harness.add_valid_bundles(bundles)
+    for key, rec in failed.items():
+        warnings.warn(f"bundle {key} skipped: {rec['error']}", stacklevel=2)
+    if not keys:
+        harness.save()
+        first = next(iter(failed.values()))
+        raise HndrError(f"no valid bundle to compare ({first['error']})")
     harness.results["methods"] = list(targets) + [m for m in missing if m not in targets]
     from compare.methods import available_methods
 
@@ -66,6 +73,7 @@ def run_compare(bundles, out_dir, options: CompareOptions, ablations=(),
     view = dict(harness.results)
     view["main"] = {k: main[k] for k in keys}
     view["bundles"] = {k: harness.results["bundles"][k] for k in keys}
+    view["failed_bundles"] = failed
     view["ablations"] = {a: {k: v for k, v in harness.results["ablations"][a].items()
                              if k in keys} for a in ablations}
     from compare.tables import write_table_md
@@ -88,13 +96,17 @@ def _methods_arg(text: str) -> list[str]:
 
 
 def _cmd_compare(args) -> int:
-    from hndr_classic.bundle import load_bundle
+    from compare.harness import describe_bundles_isolated
     from hndr_classic.lidar import parse_frame_spec
 
     frames = None
     if args.frames:
-        with load_bundle(args.bundles[0], warn=False) as b:
-            frames = parse_frame_spec(args.frames, b.num_frames)
+        # the frame count comes from the first bundle that validates, checked in a
+        # child process (a crafted bundle must not take this process down)
+        infos = [i for i in describe_bundles_isolated(args.bundles) if isinstance(i, dict)]
+        if not infos:
+            raise HndrError("no valid bundle to compare (see the errors above)")
+        frames = parse_frame_spec(args.frames, infos[0]["num_frames"])
     options = CompareOptions(
         methods=_methods_arg(args.methods), preset=args.preset, frames=frames,
         seed=args.seed, device=args.device, force=args.force,

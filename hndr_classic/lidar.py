@@ -76,6 +76,8 @@ def parse_frame_spec(spec: str | None, num_frames: int) -> list[int] | None:
             # clamp before building the list: '1:100000000000' must not allocate it
             return list(range(min(start, num_frames), min(stop, num_frames)))
         return [int(x) for x in spec.split(",") if x.strip()]
+    except HndrError:
+        raise
     except ValueError:
         raise HndrError(
             f"frames: cannot parse {spec!r} (use 'all', 'stride:K', 'A:B' or '1,2,3')"

@@ -688,3 +688,87 @@ def test_validation_child_crash_is_recorded(tmp_path, monkeypatch):
     out = describe_bundles_isolated([good, fifo, good], timeout_s=5)
     assert isinstance(out[0], dict) and isinstance(out[2], dict)
     assert out[1].startswith("validation crashed") or "not a file" in out[1]
+
+
+# ------------------------------------------------------- property-based reader test
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_DESCRS = ["|u1", "<f4", ">f4", "<f8", "<i8", "|b1", "<U4", "|O", "|V8", "<c16", "xyz",
+           "[('a', '<f4')]"]
+_dims = st.one_of(st.integers(-3, 40), st.sampled_from([0, 2**31, 2**32, 2**62, 2**64]))
+_BASE = tiny_members()
+_BASE_PICKLE = outer(_BASE["info_1"].item())
+_OPCODES = [bytes([c]) for c in b"()]}.0GJKMNQRXabcdehjlopqrstu\x80\x81\x85\x86\x87\x88\x89\x8a\x8b\x8c\x8d\x8e\x8f\x92\x93\x94\x95\x96"]
+
+
+@st.composite
+def npy_member(draw):
+    descr = draw(st.sampled_from(_DESCRS))
+    shape = tuple(draw(st.lists(_dims, max_size=4)))
+    header = (f"{{'descr': {descr if descr.startswith('[') else repr(descr)}, "
+              f"'fortran_order': {draw(st.booleans())}, 'shape': {shape!r}, }}")
+    payload = draw(st.binary(max_size=2048))
+    version = draw(st.sampled_from([(1, 0), (2, 0), (3, 0), (9, 9)]))
+    return npy_bytes(header, payload, version)
+
+
+@st.composite
+def pickle_member(draw):
+    kind = draw(st.sampled_from(["mutate", "opcodes", "truncate"]))
+    data = bytearray(_BASE_PICKLE)
+    if kind == "mutate":
+        for _ in range(draw(st.integers(1, 8))):
+            pos = draw(st.integers(0, len(data) - 1))
+            data[pos] = draw(st.integers(0, 255))
+    elif kind == "truncate":
+        data = data[: draw(st.integers(0, len(data)))]
+    else:
+        ops = draw(st.lists(st.sampled_from(_OPCODES) | st.binary(min_size=1, max_size=9),
+                            max_size=60))
+        data = bytearray(b"\x80\x02" + b"".join(ops) + b".")
+    return object_member(bytes(data))
+
+
+@st.composite
+def crafted_bundle(draw):
+    m = dict(_BASE)
+    raw = {}
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(st.sampled_from(["img_0", "img_2", "depth_0", "depth_1", "conf_2",
+                                    "num_frames", "gt_depth", "scene_name", "info_0",
+                                    "info_1", "img_\u00b2", "info_x"]))
+        m.pop(key, None)
+        raw[key] = draw(pickle_member() if key.startswith("info") else npy_member())
+    comp = draw(st.sampled_from([zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED]))
+    return m, raw, comp
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                  HealthCheck.function_scoped_fixture])
+@given(case=crafted_bundle())
+def test_reader_property_every_outcome_is_a_valid_bundle_or_one_hndr_error(tmp_path, case):
+    m, raw, comp = case
+    path = write_zip(tmp_path / "p.npz", m, compression=comp, raw=raw)
+    tracemalloc.start()
+    try:
+        try:
+            b = load_bundle(path, warn=False)
+        except HndrError as exc:
+            msg = str(exc)
+            assert msg and "\n" not in msg
+        else:
+            with b:  # a bundle that loads is consistent
+                assert b.num_frames == len(b.infos) == b.T_cam_from_world.shape[0]
+                assert np.isfinite(b.T_cam_from_world).all() and np.isfinite(b.K).all()
+                assert b.depths.shape == (b.num_frames, *b.depth_shape)
+                for i in range(b.num_frames):
+                    try:
+                        assert b.image(i).shape == (*b.image_shape, 3)
+                    except HndrError:
+                        pass
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 << 20

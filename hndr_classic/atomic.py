@@ -11,7 +11,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 from collections.abc import Iterator
 
 import numpy as np
@@ -137,4 +137,5 @@ def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     """Write an uncompressed ``.npz`` atomically (no pickled objects allowed)."""
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+            members: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
+            np.savez(f, **members)

@@ -700,7 +700,8 @@ _DESCRS = ["|u1", "<f4", ">f4", "<f8", "<i8", "|b1", "<U4", "|O", "|V8", "<c16",
 _dims = st.one_of(st.integers(-3, 40), st.sampled_from([0, 2**31, 2**32, 2**62, 2**64]))
 _BASE = tiny_members()
 _BASE_PICKLE = outer(_BASE["info_1"].item())
-_OPCODES = [bytes([c]) for c in b"()]}.0GJKMNQRXabcdehjlopqrstu\x80\x81\x85\x86\x87\x88\x89\x8a\x8b\x8c\x8d\x8e\x8f\x92\x93\x94\x95\x96"]
+_OPCODES = [bytes([c]) for c in b"()]}.0GJKMNQRXabcdehjlopqrstu"
+            b"\x80\x81\x85\x86\x87\x88\x89\x8a\x8b\x8c\x8d\x8e\x8f\x92\x93\x94\x95\x96"]
 
 
 @st.composite

@@ -234,8 +234,7 @@ class NpzReader:
         except MemoryError:
             raise BundleError(f"{key}: not enough memory to load the member") from None
         arr = np.frombuffer(buf, dtype=hdr.dtype, count=count)
-        order = "F" if hdr.fortran_order else "C"
-        return arr.reshape(hdr.shape, order=order)
+        return arr.reshape(hdr.shape, order="F" if hdr.fortran_order else "C")
 
     def pickled_object(self, key: str) -> object:
         """Load an object-array member through the allow-list unpickler.

@@ -172,17 +172,17 @@ class Bundle:
         self.has_images = "img_0" in reader
         self.image_shape: tuple[int, int] | None = None
         self.depth_shape: tuple[int, int] | None = None
-        self.depths = None
-        self.confs = None
-        self.gt_depth = None
-        self.gt_T_cam_from_world = None
-        self.scene_name = None
+        self.depths: np.ndarray | None = None
+        self.confs: np.ndarray | None = None
+        self.gt_depth: np.ndarray | None = None
+        self.gt_T_cam_from_world: np.ndarray | None = None
+        self.scene_name: str | None = None
         self.masked_depth_pixels = 0
         self.T_cam_from_world = np.stack(
             [opencv_from_arkit(info.world_to_camera) for info in infos]
         )
         self.timestamps = np.array([info.timestamp for info in infos])
-        self.K = None
+        self.K: np.ndarray | None = None
 
     # ------------------------------------------------------------------ access
     def image(self, i: int) -> np.ndarray:
@@ -195,6 +195,7 @@ class Bundle:
         if not self.has_images:
             raise BundleError(f"{self.path.name}: pose-only bundle has no images")
         self._check_index(i)
+        assert self.image_shape is not None  # set whenever has_images
         img = self._reader.array(f"img_{i}")
         if img.shape != (*self.image_shape, 3) or img.dtype != np.uint8:
             raise BundleError(
@@ -218,6 +219,8 @@ class Bundle:
 
     def K_depth(self, i: int) -> np.ndarray:
         """Portrait intrinsics of frame ``i``'s depth grid, (3, 3)."""
+        if self.K is None or self.image_shape is None or self.depth_shape is None:
+            raise BundleError(f"{fmt_path(self.path.name)}: pose-only bundle has no depth grid")
         return depth_grid_intrinsics(self.K[i], self.image_shape, self.depth_shape)
 
     def camera_centres_ref(self, ref: int = 0) -> np.ndarray:

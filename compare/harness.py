@@ -373,7 +373,9 @@ def load_results(out_dir) -> dict:
             data = json.loads(path.read_text())
             if data.get("version") == RESULTS_VERSION and isinstance(data.get("runs"), dict):
                 return data
-        except (json.JSONDecodeError, AttributeError):
+        except (ValueError, AttributeError, RecursionError, OSError):
+            # corrupt, not UTF-8 (UnicodeDecodeError is a ValueError), or unreadable:
+            # start afresh rather than crash; the file is rewritten atomically
             pass
     return {"version": RESULTS_VERSION, "bundles": {}, "runs": {}, "missing_methods": {}}
 

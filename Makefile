@@ -10,7 +10,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch==2.13.0 is the CPU wheel on this machine's disk; a bare "torch" may pull CUDA.
-	$(PY) -m pip install --quiet -e '.[test,neural]'
+	$(PY) -m pip install --quiet -e '.[test,neural,cluster]'
 	touch $@
 
 setup: $(VENV)/.installed

@@ -18,6 +18,7 @@ from hndr_classic.errors import HndrError
 #: Modules that contribute subcommands, in help order.
 COMMAND_MODULES = [
     "compare.commands.bundle_tools",   # inspect, refine, evaluate
+    "compare.commands.export",         # export
     "hndr_classic.synth.cli",          # synth
     "compare.commands.bench",          # bench
     "compare.commands.compare_cmd",    # compare, demo

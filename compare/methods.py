@@ -27,12 +27,38 @@ class MethodSpec:
     description : str
     requires : tuple of str
         Importable modules the method needs (checked before running).
+    takes : tuple of str, optional
+        The ``hndr refine`` options the method reads (of :data:`REFINE_OPTIONS`);
+        ``None`` = all. Others are refused (:meth:`check_options`) rather than
+        silently ignored.
     """
 
     name: str
     target: str
     description: str
     requires: tuple[str, ...] = ()
+    takes: tuple[str, ...] | None = None
+
+    def check_options(self, given) -> None:
+        """Refuse request options the method does not read.
+
+        Parameters
+        ----------
+        given : iterable of str
+            Names from :data:`REFINE_OPTIONS` the user set.
+
+        Raises
+        ------
+        HndrError
+            One line naming the first refused option and what the method takes.
+        """
+        if self.takes is None:
+            return
+        for opt in given:
+            if opt not in self.takes:
+                takes = ", ".join(f"--{t.replace('_', '-')}" for t in self.takes) or "none"
+                raise HndrError(f"--{opt.replace('_', '-')}: method '{self.name}' does not take "
+                                f"this option (it takes: {takes})")
 
     def unavailable_reason(self) -> str | None:
         """``None`` if the method can run here, else why not."""
@@ -58,13 +84,18 @@ class MethodSpec:
         return getattr(importlib.import_module(module), func)
 
 
+#: Request options of ``hndr refine`` a method may or may not read.
+REFINE_OPTIONS = ("frames", "config", "preset", "device", "seed", "resume", "work_dir")
+
 METHODS: dict[str, MethodSpec] = {
     spec.name: spec
     for spec in [
         MethodSpec("zavg", "hndr_classic.lidar:refine_zavg",
-                   "LiDAR baseline: all phone depth maps reprojected, averaged, upsampled"),
+                   "LiDAR baseline: all phone depth maps reprojected, averaged, upsampled",
+                   takes=("frames",)),
         MethodSpec("classic", "hndr_classic.explicit.api:refine_classic",
-                   "explicit depth-offset + confidence fields, regularised least squares"),
+                   "explicit depth-offset + confidence fields, regularised least squares",
+                   takes=("frames", "config", "preset")),
         MethodSpec("neural", "hndr_neural.api:refine_neural",
                    "the paper's implicit coordinate MLP (PyTorch)", requires=("torch",)),
     ]

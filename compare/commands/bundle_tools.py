@@ -96,6 +96,17 @@ def _cmd_refine(args) -> int:
     from hndr_classic.viz import save_depth_pngs
 
     spec = get_method(args.method)
+    # Refuse, before any work, options this method would silently ignore.
+    given = {"config": args.config is not None, "preset": args.preset is not None,
+             "device": args.device is not None, "seed": args.seed is not None,
+             "resume": args.resume, "work_dir": args.work_dir is not None}
+    spec.check_options([k for k, v in given.items() if v])
+    export_options = None
+    if args.export is not None:
+        from compare.commands.export import check_out_dir, options_from_args
+
+        export_options = options_from_args(args)
+        check_out_dir(args.export, [args.bundle])
     run = spec.load()
     bundle = load_bundle(args.bundle)
     request = RefineRequest(
@@ -103,13 +114,19 @@ def _cmd_refine(args) -> int:
         config_path=args.config,
         preset=args.preset,
         device=args.device,
-        seed=args.seed,
+        seed=0 if args.seed is None else args.seed,
         resume=args.resume,
         work_dir=args.work_dir,
         progress=not args.quiet,
     )
     result = run(bundle, request)
     save_result(args.out, result)
+    if export_options is not None:
+        from compare.commands.export import run_export
+        from hndr_classic.export import input_from_result
+
+        run_export(input_from_result(result), bundle, args.export, export_options,
+                   quiet=args.quiet)
     if args.save_png:
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],
                         prefix=f"{result.method}_")
@@ -132,11 +149,17 @@ def register(sub) -> None:
     p.add_argument("--config", default=None, help="JSON file with method config fields")
     p.add_argument("--preset", default=None, help="method preset (neural: paper|quick)")
     p.add_argument("--device", default=None, help="cpu or cuda (neural)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0; neural)")
     p.add_argument("--resume", action="store_true", help="resume from --work-dir checkpoint")
     p.add_argument("--work-dir", default=None, help="folder for checkpoints and logs")
     p.add_argument("--save-png", default=None, type=Path,
                    help="folder for depth, normals and confidence PNGs")
+    p.add_argument("--export", default=None, type=Path, metavar="DIR",
+                   help="also write TIFF/16-bit PNG depth, PLY points and camera JSON "
+                        "(as 'hndr export')")
+    from compare.commands.export import add_export_options
+
+    add_export_options(p, prefix="export-")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_refine)
 

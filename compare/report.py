@@ -117,7 +117,7 @@ def region_stats(maps: dict[str, np.ndarray], regions: dict[str, np.ndarray]) ->
         ``{map_name: {region: mean or None}}`` plus ``"_fraction"``: each region's
         share of the valid pixels.
     """
-    out = {}
+    out: dict = {}
     first = next(iter(regions.values()))
     # Regions come in complementary pairs; the first pair's union is the valid set.
     valid_all = first | list(regions.values())[1] if len(regions) > 1 else first
@@ -275,7 +275,7 @@ def fig_histograms(path, errors: dict, xlabel: str, title: str) -> Path:
     """Histograms of signed errors (mm), one outline per method, shared bins."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
-    finite = np.concatenate([e[np.isfinite(e)] for e in errors.values()]) if errors else []
+    finite: np.ndarray | list = np.concatenate([e[np.isfinite(e)] for e in errors.values()]) if errors else []
     if len(finite):
         # A robust range: edge outliers would squeeze the bulk into one bin.
         lim = float(1.5 * np.percentile(np.abs(finite), 95)) or 1.0
@@ -372,6 +372,9 @@ def md_table_to_html(lines: list[str]) -> str:
     """Convert this module's own markdown table lines to an HTML table."""
     if not lines:
         return ""
+    # Lines after the table that do not start with "|" are its notes (footnotes).
+    notes = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("|")]
+    lines = [ln for ln in lines if ln.lstrip().startswith("|")]
     rows = [ln.strip().strip("|").split("|") for ln in lines if not set(ln) <= set("|-: ")]
     out = ["<table>"]
     for i, cells in enumerate(rows):
@@ -384,6 +387,7 @@ def md_table_to_html(lines: list[str]) -> str:
             cells_html.append(f"<{tag}>{c}</{tag}>")
         out.append("<tr>" + "".join(cells_html) + "</tr>")
     out.append("</table>")
+    out += [f"<p class='note'>{html.escape(n)}</p>" for n in notes]
     return "\n".join(out)
 
 
@@ -626,7 +630,7 @@ def ablation_section(out_dir: Path, results: dict, name: str) -> tuple[str, list
 
 def render_report(out_dir, results: dict, progress: bool = False) -> tuple[str, list[str]]:
     """Make every figure and return (page HTML, figure paths relative to DIR)."""
-    from compare.tables import gt_table, methods_in, pe_table, runtime_table
+    from compare.tables import coverage_table, gt_table, methods_in, pe_table, runtime_table
     from hndr_classic.progress import progress_bar
 
     out_dir = Path(out_dir)
@@ -642,6 +646,11 @@ def render_report(out_dir, results: dict, progress: bool = False) -> tuple[str, 
     gt = gt_table(results)
     if gt:
         body += ["<h3>Ground-truth depth error: MAE/RMSE [mm]</h3>", md_table_to_html(gt)]
+    body += ["<h3>Coverage: share of pixels each method defined, PE / GT</h3>",
+             md_table_to_html(coverage_table(results)),
+             "<p class='note'>Headline PE and GT figures cover every reference pixel and "
+             "every valid ground-truth pixel: undefined predictions are filled with Z_avg "
+             "and counted; † marks coverage below 99 %.</p>"]
     body += ["<h3>Runtime / peak memory</h3>", md_table_to_html(runtime_table(results)),
              "<p class='note'>Photometric error alone cannot rank methods on synthetic "
              "bundles with pose noise (a shared pose error is absorbed into depth): read it "

@@ -1,11 +1,15 @@
 """``DIR/table.md``: the paper's Table 1 layout and friends, from ``results.json``.
 
 1. Photometric error (Table 1 of the paper): rows = scenes, columns = methods, each
-   cell ``MAE/MSE`` in 0-255 units, the lowest of each in bold.
+   cell ``MAE/MSE`` in 0-255 units with enough digits to separate the methods, the
+   lowest in bold only when it is a real winner (lower than every other as printed,
+   coverage >= 99 %).
 2. Ground-truth depth error (synthetic bundles only), same layout, each cell
    ``MAE/RMSE`` in mm.
-3. Runtime and peak memory.
-4. One long-format table per ablation that was run.
+3. Coverage (share of pixels each method defined); a method below 99 % is flagged
+   with a dagger in every table.
+4. Runtime and peak memory.
+5. One long-format table per ablation that was run.
 """
 
 from __future__ import annotations
@@ -29,18 +33,47 @@ def _fmt(x: float | None, digits: int = 3) -> str:
     return f"{x:.{digits - 1}f}" if abs(x) >= 1 else f"{x:.{digits}f}"
 
 
-def _bold_best(values: list[float | None]) -> list[str]:
-    """Format values, the minimum (or ties) in bold."""
-    finite = [v for v in values if v is not None and math.isfinite(v)]
-    best = min(finite) if finite else None
-    out = []
-    for v in values:
-        s = _fmt(v)
-        if best is not None and v is not None and s != MISSING and _fmt(v) == _fmt(best) \
-                and len(finite) > 1:
-            s = f"**{s}**"
-        out.append(s)
+#: A method whose prediction covers less than this fraction is flagged in the tables.
+COVERAGE_FLAG = 0.99
+FLAG = "†"
+
+
+def distinct_digits(values: list[float | None], start: int = 3, most: int = 6) -> int:
+    """Fewest significant digits (``start`` to ``most``) at which values that differ
+    also print differently, so a table never shows two methods as equal that are not."""
+    finite = sorted({float(v) for v in values if v is not None and math.isfinite(v)})
+    for digits in range(start, most + 1):
+        texts = [_fmt(v, digits) for v in finite]
+        if len(set(texts)) == len(texts):
+            return digits
+    return most
+
+
+def _bold_best(values: list[float | None], eligible: list[bool] | None = None) -> list[str]:
+    """Format a row of values with enough digits to separate them, and bold the
+    minimum only when it is a real winner: lower than every other value as printed,
+    and (``eligible``) not flagged for low coverage."""
+    digits = distinct_digits(values)
+    texts = [_fmt(v, digits) for v in values]
+    vals = [float(v) if v is not None and math.isfinite(v) else math.nan for v in values]
+    ok = [math.isfinite(v) for v in vals]
+    eligible = eligible or [True] * len(values)
+    out = list(texts)
+    if sum(ok) > 1:
+        best = min((i for i in range(len(vals)) if ok[i]), key=lambda i: vals[i])
+        rivals = [i for i in range(len(vals)) if ok[i] and i != best]
+        if eligible[best] and all(texts[i] != texts[best] and vals[i] > vals[best]
+                                  for i in rivals):
+            out[best] = f"**{texts[best]}**"
     return out
+
+
+def low_coverage(rec: dict | None, key: str) -> float | None:
+    """The record's coverage ``key`` if it is below :data:`COVERAGE_FLAG`, else ``None``."""
+    if not rec or rec.get("status") != OK:
+        return None
+    cov = rec.get(key)
+    return float(cov) if cov is not None and cov < COVERAGE_FLAG else None
 
 
 def methods_in(results: dict) -> list[str]:
@@ -59,32 +92,65 @@ def _status_cell(rec: dict | None) -> str:
 
 
 def _pair_table(results: dict, methods: list[str], key_a: str, key_b: str,
-                only_gt: bool = False) -> list[str]:
+                only_gt: bool = False, coverage_key: str | None = None) -> list[str]:
     lines = ["| scene | " + " | ".join(methods) + " |",
              "|---|" + "---|" * len(methods)]
-    rows = 0
+    rows, flagged = 0, False
     for bundle, info in results["bundles"].items():
         if bundle not in results.get("main", {}) or (only_gt and not info.get("has_gt")):
             continue
         recs = [main_record(results, bundle, m) for m in methods]
         vals_a = [r.get(key_a) if r and r.get("status") == OK else None for r in recs]
         vals_b = [r.get(key_b) if r and r.get("status") == OK else None for r in recs]
-        a, b = _bold_best(vals_a), _bold_best(vals_b)
-        cells = [f"{x}/{y}" if not _status_cell(r) else _status_cell(r)
-                 for x, y, r in zip(a, b, recs)]
+        low = [low_coverage(r, coverage_key) if coverage_key else None for r in recs]
+        eligible = [c is None for c in low]
+        a, b = _bold_best(vals_a, eligible), _bold_best(vals_b, eligible)
+        cells = []
+        for x, y, r, c in zip(a, b, recs, low):
+            cell = _status_cell(r) or f"{x}/{y}"
+            if c is not None:
+                cell += f" {FLAG} {100 * c:.1f} %"
+                flagged = True
+            cells.append(cell)
         lines.append(f"| {bundle} | " + " | ".join(cells) + " |")
         rows += 1
+    if flagged:
+        lines += ["", f"{FLAG} coverage below {100 * COVERAGE_FLAG:.0f} % (the share of pixels "
+                  "the method defined): its holes were filled with Z_avg and counted, and it "
+                  "is never bold."]
     return lines if rows else []
 
 
 def pe_table(results: dict) -> list[str]:
     """Table 1 layout: ``PE MAE/MSE`` per scene and method (markdown lines)."""
-    return _pair_table(results, methods_in(results), "pe_mae", "pe_mse")
+    return _pair_table(results, methods_in(results), "pe_mae", "pe_mse",
+                       coverage_key="pe_coverage")
 
 
 def gt_table(results: dict) -> list[str]:
     """Ground-truth ``MAE/RMSE`` in mm, same layout; empty without GT bundles."""
-    return _pair_table(results, methods_in(results), "gt_mae_mm", "gt_rmse_mm", only_gt=True)
+    return _pair_table(results, methods_in(results), "gt_mae_mm", "gt_rmse_mm", only_gt=True,
+                       coverage_key="gt_coverage")
+
+
+def coverage_table(results: dict) -> list[str]:
+    """Per scene and method: ``PE coverage / GT coverage`` in percent (markdown lines)."""
+    methods = methods_in(results)
+    lines = ["| scene | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for bundle in results.get("main", {}):
+        cells = []
+        for m in methods:
+            r = main_record(results, bundle, m)
+            if r is None or r.get("status") != OK:
+                cells.append(_status_cell(r) or MISSING)
+                continue
+            parts = [f"{100 * r[k]:.1f} %" if r.get(k) is not None else MISSING
+                     for k in ("pe_coverage", "gt_coverage")]
+            flag = f" {FLAG}" if (low_coverage(r, "pe_coverage") is not None
+                                 or low_coverage(r, "gt_coverage") is not None) else ""
+            cells.append(" / ".join(parts) + flag)
+        lines.append(f"| {bundle} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def runtime_table(results: dict) -> list[str]:
@@ -154,14 +220,21 @@ def render_table_md(results: dict) -> str:
         out.append("")
     out += ["## Photometric error (paper Table 1 layout)", "",
             "Each cell is mean absolute / mean squared photometric error over all frames, "
-            "RGB in 0-255 units (lower is better; best in bold).", ""]
+            "RGB in 0-255 units, over every reference pixel (pixels a method leaves "
+            "undefined are filled with Z_avg and counted). Lower is better; bold only "
+            "where one method is lower than every other as printed, with digits enough "
+            "to tell the methods apart.", ""]
     out += pe_table(results) or ["(no finished runs)"]
     gt = gt_table(results)
     if gt:
         out += ["", "## Ground-truth depth error", "",
                 "Each cell is mean absolute / root mean squared depth error in mm against "
-                "the bundle's `gt_depth` (0.15-0.65 m, 16 px border excluded; best in bold).",
-                ""] + gt
+                "the bundle's `gt_depth` over every valid ground-truth pixel (0.15-0.65 m, "
+                "16 px border excluded; undefined predictions filled with Z_avg and "
+                "counted; bold as above).", ""] + gt
+    out += ["", "## Coverage", "", "Share of pixels the method defined: reference pixels "
+            f"(PE) / valid ground-truth pixels (GT); {FLAG} below "
+            f"{100 * COVERAGE_FLAG:.0f} %.", ""] + coverage_table(results)
     out += ["", "## Runtime", "", "Method wall time (excluding bundle loading) / peak "
             "resident memory of the process that ran it.", ""] + runtime_table(results)
     for name in results.get("ablations", {}):

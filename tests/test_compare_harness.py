@@ -74,6 +74,9 @@ def test_results_json_fields(compared):
                     "gt_rmse_mm", "depth_path"):
             assert key in rec, key
         assert 0 < rec["pe_mae"] < 255 and rec["pe_mse"] >= rec["pe_mae"] ** 2 * 0.99
+        depth = load_depth_file(out / rec["depth_path"])
+        assert rec["pe_coverage"] == pytest.approx(np.isfinite(depth).mean())
+        assert 0 < rec["gt_coverage"] <= 1
         # Each run is a separate spawn child: its peak RSS is a real, bounded number.
         assert 20 < rec["peak_rss_mb"] < 8000
         depth = load_depth_file(out / rec["depth_path"])
@@ -92,7 +95,8 @@ def test_table_md_layout(compared):
     assert "## Photometric error (paper Table 1 layout)" in text
     assert "## Ground-truth depth error" in text and "## Runtime" in text
     header = "| scene | " + " | ".join(wanted) + " |"
-    assert text.count(header) == 3  # PE, GT and runtime tables
+    assert text.count(header) == 4  # PE, GT, coverage and runtime tables
+    assert "## Coverage" in text
     gt_section = text.split("## Ground-truth depth error")[1].split("## Runtime")[0]
     row = [ln for ln in gt_section.splitlines() if ln.startswith("| tiny |")][0]
     cells = [c.strip() for c in row.strip("|").split("|")][1:]

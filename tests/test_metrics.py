@@ -50,17 +50,42 @@ def test_depth_metrics_hand_computed():
     assert p["gt_mae_mm"] == 0 and p["gt_within_1mm"] == 1.0
 
 
-def test_depth_metrics_excludes_non_finite_estimates_and_validates():
+def test_depth_metrics_counts_missing_estimates_as_failures():
     gt = np.full((40, 40), 0.4)
     est = gt + 0.002
     est[20, 20] = np.nan
+    est[21, 21] = -1.0  # non-positive is missing too
     m = depth_metrics(est, gt)
-    assert m["gt_pixels"] == 8 * 8 - 1
-    assert m["gt_mae_mm"] == pytest.approx(2.0)
+    assert m["gt_pixels"] == 8 * 8
+    assert m["gt_coverage"] == pytest.approx(62 / 64)
+    # missing pixels err by their true depth (400 mm) without a fill
+    assert m["gt_mae_mm"] == pytest.approx((62 * 2.0 + 2 * 400.0) / 64)
+    assert m["gt_mae_mm_covered"] == pytest.approx(2.0)
+    assert m["gt_within_5mm"] == pytest.approx(62 / 64)
+    # with a fill, they score the fill's error, and still never count as "within"
+    fill = gt + 0.001
+    f = depth_metrics(est, gt, fill=fill)
+    assert f["gt_mae_mm"] == pytest.approx((62 * 2.0 + 2 * 1.0) / 64)
+    assert f["gt_within_1mm"] == 0.0 and f["gt_within_5mm"] == pytest.approx(62 / 64)
     with pytest.raises(HndrError, match="shape"):
         depth_metrics(est[:10], gt)
+    with pytest.raises(HndrError, match="fill: shape"):
+        depth_metrics(est, gt, fill=fill[:10])
     with pytest.raises(HndrError, match="no pixel"):
         depth_metrics(est, np.full((40, 40), 2.0))
     mask = np.zeros((40, 40), bool)
     mask[0, 0] = True
     assert depth_metrics(est, gt, mask=mask)["gt_pixels"] == 1
+
+
+def test_a_patch_of_true_depth_does_not_beat_a_full_estimate():
+    """The gaming case of issue 13: NaN everywhere but a 10x10 patch of the truth."""
+    rng = np.random.default_rng(1)
+    gt = 0.3 + 0.1 * rng.random((80, 80))
+    honest = gt + rng.normal(0, 0.003, gt.shape)  # ~2.4 mm MAE everywhere
+    patch = np.full(gt.shape, np.nan)
+    patch[30:40, 30:40] = gt[30:40, 30:40]
+    m_h, m_p = depth_metrics(honest, gt), depth_metrics(patch, gt, fill=honest + 0.01)
+    assert m_p["gt_mae_mm_covered"] == 0.0  # what the old metric reported
+    assert m_p["gt_coverage"] == pytest.approx(100 / 48**2)
+    assert m_p["gt_mae_mm"] > m_h["gt_mae_mm"]

@@ -67,14 +67,26 @@ def _cmd_inspect(args) -> int:
 def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False) -> dict:
     """PE and (when the bundle has ``gt_depth``) ground-truth metrics of a depth map.
 
-    A depth map of another size is bilinearly resized to the image first.
+    A depth map of another size is bilinearly resized to the image first. Pixels the
+    map leaves undefined (non-finite or non-positive) are not dropped: they are
+    filled with the bundle's ``Z_avg`` (all frames) and counted, so the headline PE
+    and GT figures cover every reference pixel / every valid ground-truth pixel, and
+    a map with holes scores the baseline there. ``pe_coverage`` (fraction of
+    reference pixels the map defines) and ``gt_coverage`` (fraction of valid
+    ground-truth pixels) say how much was the method's own.
     """
+    from hndr_classic.lidar import z_avg
+
     depth = resize_depth(depth, bundle.image_shape)
-    pe = photometric_error(bundle, depth, frames=frames, progress=progress)
+    with np.errstate(invalid="ignore"):
+        defined = np.isfinite(depth) & (depth > 0)
+    fill = None if defined.all() else z_avg(bundle)
+    filled = depth if fill is None else np.where(defined, depth, fill)
+    pe = photometric_error(bundle, filled, frames=frames, progress=progress)
     out = {"pe_mae": pe.mae, "pe_mse": pe.mse, "pe_frames": len(pe.frames),
-           "pe_samples": pe.n_samples}
+           "pe_samples": pe.n_samples, "pe_coverage": float(defined.mean())}
     if bundle.gt_depth is not None:
-        out.update(depth_metrics(depth, bundle.gt_depth))
+        out.update(depth_metrics(depth, bundle.gt_depth, fill=fill))
     return out
 
 

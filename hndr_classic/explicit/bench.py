@@ -84,7 +84,9 @@ def evaluate(bundle_path, out_path, frames="all") -> dict:
     d_c = load_depth_file(out_path)
     d_z = np.load(str(out_path) + ".zavg.npy")
     out = {}
-    for name, d in (("zavg", d_z), ("classic", d_c), ("gt", b.gt_depth)):
+    # A real phone bundle has no ground truth: PE and timing only.
+    maps = [("zavg", d_z), ("classic", d_c)] + ([("gt", b.gt_depth)] if b.gt_depth is not None else [])
+    for name, d in maps:
         pe = photometric_error(b, np.nan_to_num(d, nan=1.0), frames=fr)
         out[f"{name}_pe_mse"] = pe.mse
         if b.gt_depth is not None and name != "gt":
@@ -98,6 +100,13 @@ def evaluate(bundle_path, out_path, frames="all") -> dict:
             out["textureless_px"] = int(flat.sum())
             out["textureless_excess_mm"] = float(err_c - err_z)
     return out
+
+
+def _na(x, fmt: str, width: int = 0) -> str:
+    """``format(x, fmt)``, or ``n/a`` for a missing / NaN value (no ground truth)."""
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return f"{'n/a':>{width}s}" if width else "n/a"
+    return format(x, fmt)
 
 
 def _ensure_bundle(work: Path, scene: str, frames: int, scale: int, seed: int) -> Path:
@@ -164,16 +173,18 @@ def main(argv=None) -> int:
           f"{'PE cls':>8s} {'PE gt':>8s} {'flat+mm':>7s} {'t zavg':>7s} {'t cls':>7s} "
           f"{'x zavg':>7s} {'RSS MB':>7s}")
     for r in rows:
-        ratio = r.get("classic_gt_mae_mm", np.nan) / r.get("zavg_gt_mae_mm", np.nan)
+        has_gt = "zavg_gt_mae_mm" in r
+        ratio = r["classic_gt_mae_mm"] / r["zavg_gt_mae_mm"] if has_gt else None
         r["mae_ratio"] = ratio
-        r["meets_mae"] = bool(ratio <= r["mae_target"])
+        r["meets_mae"] = bool(ratio <= r["mae_target"]) if has_gt else None
         r["meets_pe"] = bool(r["classic_pe_mse"] <= r["zavg_pe_mse"])
         r["meets_time"] = bool(r["wall_s"] <= r["time_target_s"])
         r["meets_rss"] = None if r["rss_target_mb"] is None else bool(
             r["rss_mb"] <= r["rss_target_mb"])
-        print(f"{r['bundle']:34s} {r.get('zavg_gt_mae_mm', np.nan):8.3f} "
-              f"{r.get('classic_gt_mae_mm', np.nan):8.3f} {ratio:6.2f} {r['zavg_pe_mse']:8.3f} "
-              f"{r['classic_pe_mse']:8.3f} {r['gt_pe_mse']:8.3f} "
+        print(f"{r['bundle']:34s} {_na(r.get('zavg_gt_mae_mm'), '8.3f', 8)} "
+              f"{_na(r.get('classic_gt_mae_mm'), '8.3f', 8)} {_na(ratio, '6.2f', 6)} "
+              f"{r['zavg_pe_mse']:8.3f} {r['classic_pe_mse']:8.3f} "
+              f"{_na(r.get('gt_pe_mse'), '8.3f', 8)} "
               f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
               f"{r['wall_s']:7.2f} {r['wall_s'] / max(r['zavg_s'], 1e-9):7.1f} "
               f"{r['rss_mb']:7.0f}")
@@ -184,13 +195,16 @@ def main(argv=None) -> int:
         flat = r.get("textureless_excess_mm")
         r["meets_textureless"] = None if flat is None else bool(flat <= 0.2)
         flat_s = "n/a" if flat is None else ("OK" if r["meets_textureless"] else "MISS")
-        r["pe_halfway"] = bool(r["classic_pe_mse"]
-                               <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
+        r["pe_halfway"] = None if "gt_pe_mse" not in r else bool(
+            r["classic_pe_mse"] <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
         rss_s = "" if r["meets_rss"] is None else f", RSS {'OK' if r['meets_rss'] else 'MISS'}"
+        mae_s = "n/a (no ground truth)" if r["meets_mae"] is None else \
+            f"{'OK' if r['meets_mae'] else 'MISS'} (<= {r['mae_target']})"
+        half_s = "" if r["pe_halfway"] is None else \
+            f" (half-way to GT: {'yes' if r['pe_halfway'] else 'no'})"
         print(f"  {r['bundle']} ({r['setting']} {r['image_shape'][0]}x{r['image_shape'][1]}, "
-              f"{r['num_frames']} frames): mae {'OK' if r['meets_mae'] else 'MISS'} "
-              f"(<= {r['mae_target']}), PE {'OK' if r['meets_pe'] else 'MISS'}"
-              f"{' (half-way to GT: ' + ('yes' if r['pe_halfway'] else 'no') + ')'}, "
+              f"{r['num_frames']} frames): mae {mae_s}, PE {'OK' if r['meets_pe'] else 'MISS'}"
+              f"{half_s}, "
               f"time {'OK' if r['meets_time'] else 'MISS'} (<= {r['time_target_s']:.0f} s)"
               f"{rss_s}, textureless {flat_s}")
     # the same numbers as a Markdown table (docs/explicit-solver.md)
@@ -200,11 +214,12 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         flat = r.get("textureless_excess_mm")
-        print(f"| {r['bundle']} | {r.get('zavg_gt_mae_mm', np.nan):.3f} | "
-              f"{r.get('classic_gt_mae_mm', np.nan):.3f} | {r['mae_ratio']:.2f} "
-              f"(<= {r['mae_target']}) {'OK' if r['meets_mae'] else 'MISS'} | "
+        mae_s = "n/a" if r["meets_mae"] is None else \
+            f"{r['mae_ratio']:.2f} (<= {r['mae_target']}) {'OK' if r['meets_mae'] else 'MISS'}"
+        print(f"| {r['bundle']} | {_na(r.get('zavg_gt_mae_mm'), '.3f')} | "
+              f"{_na(r.get('classic_gt_mae_mm'), '.3f')} | {mae_s} | "
               f"{r['zavg_pe_mse']:.2f} / "
-              f"{r['classic_pe_mse']:.2f} / {r['gt_pe_mse']:.2f} | "
+              f"{r['classic_pe_mse']:.2f} / {_na(r.get('gt_pe_mse'), '.2f')} | "
               f"{'n/a' if flat is None else f'{flat:+.3f}'} | {r['wall_s']:.1f} "
               f"({r['zavg_s']:.2f}) | {r['rss_mb']:.0f} |")
     table = []

@@ -9,8 +9,11 @@ fresh ``multiprocessing`` *spawn* child, which
   recorded as failed and the comparison carries on.
 
 After every job ``results.json`` is rewritten atomically, and a re-run skips jobs
-whose key (bundle fingerprint, method, request) already finished, so long runs
-survive interruption; ``force=True`` re-runs everything.
+whose key (bundle fingerprint, method, request, and the solver's version: the
+package version and a digest of the method's source, see :func:`solver_version`)
+already finished, so long runs survive interruption and an upgraded solver re-runs
+by itself; ``force=True`` re-runs everything. ``workers=N`` / ``scheduler=ADDRESS``
+run the jobs on a Dask cluster instead (:mod:`compare.dask_runner`).
 
 Layout of ``DIR``::
 
@@ -29,6 +32,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from hndr_classic.atomic import write_json
 from hndr_classic.errors import ConfigError, HndrError
@@ -91,13 +95,59 @@ class Job:
             "device": self.device,
         }
 
-    def key(self, fingerprint: str) -> str:
-        """Cache key: bundle name, method and a hash of the bundle file and request."""
+    def key(self, fingerprint: str, version: str = "") -> str:
+        """Cache key: bundle name, method and a hash of the bundle file, the request
+        (config preset, overrides, frames, seed, device) and the solver version."""
         payload = json.dumps({"bundle": fingerprint, "method": self.method,
-                              "target": self.target, "request": self.request_dict()},
+                              "target": self.target, "request": self.request_dict(),
+                              "version": version},
                              sort_keys=True, default=str)
         digest = hashlib.sha1(payload.encode()).hexdigest()[:10]
         return f"{self.bundle_key}__{self.method}__{digest}"
+
+
+def solver_version(target: str, sources: tuple[str, ...] | None = None) -> str:
+    """Version of a method's code: the ``hndr`` package version and a digest of the
+    source files its results depend on.
+
+    Parameters
+    ----------
+    target : str
+        ``"module:function"``.
+    sources : tuple of str, optional
+        Modules or packages (all ``.py`` files below them) to digest; default the
+        target's module alone.
+
+    Returns
+    -------
+    version : str
+        ``"<package version>+<12 hex digits>"``; editing any of the sources (or
+        installing a new release) changes it, so cached results are re-run.
+    """
+    import importlib.util
+    from importlib import metadata
+
+    try:
+        pkg = metadata.version("hndr")
+    except metadata.PackageNotFoundError:
+        pkg = "0"
+    h = hashlib.sha1()
+    for name in sorted(sources or (target.split(":")[0],)):
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None or spec.origin is None:
+            h.update(f"{name}:missing".encode())
+            continue
+        if spec.submodule_search_locations:
+            files = sorted(f for d in spec.submodule_search_locations for f in Path(d).rglob("*.py"))
+        else:
+            files = [Path(spec.origin)]
+        for f in files:
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return f"{pkg}+{h.hexdigest()[:12]}"
 
 
 def bundle_fingerprint(path) -> str:
@@ -323,6 +373,10 @@ class CompareOptions:
     method_overrides : dict
         Per-method config overrides for every run of that method, e.g.
         ``{"neural": {"epochs": 2}}`` (ablations add theirs on top).
+    workers : int, optional
+        Run the jobs on a Dask LocalCluster of this many worker processes.
+    scheduler : str, optional
+        Run the jobs on the Dask cluster of this scheduler address.
     """
 
     methods: list[str] = field(default_factory=lambda: ["zavg", "classic", "neural"])
@@ -335,6 +389,8 @@ class CompareOptions:
     timeout_s: float | None = None
     progress: bool = True
     method_overrides: dict = field(default_factory=dict)
+    workers: int | None = None
+    scheduler: str | None = None
 
 
 def resolve_methods(names) -> tuple[dict[str, str], dict[str, str]]:
@@ -409,6 +465,7 @@ class Harness:
         self.results = load_results(self.out_dir)
         (self.out_dir / "results").mkdir(parents=True, exist_ok=True)
         self._fingerprints: dict[str, str] = {}
+        self._versions: dict[str, str] = {}  # target -> solver_version
         self._ran: set[str] = set()  # ids run in this session (--force runs each once)
         self.results.setdefault("main", {})
         self.results.setdefault("ablations", {})
@@ -425,8 +482,18 @@ class Harness:
             self._fingerprints[key] = info["fingerprint"]
         return keys
 
+    def version(self, job: Job) -> str:
+        """The solver version of a job's method (computed once per target)."""
+        if job.target not in self._versions:
+            from compare.methods import METHODS
+
+            spec = METHODS.get(job.method)
+            sources = spec.sources if spec is not None and spec.target == job.target else None
+            self._versions[job.target] = solver_version(job.target, sources)
+        return self._versions[job.target]
+
     def job_id(self, job: Job) -> str:
-        return job.key(self._fingerprints[job.bundle_key])
+        return job.key(self._fingerprints[job.bundle_key], self.version(job))
 
     def is_done(self, job: Job) -> bool:
         rec = self.results["runs"].get(self.job_id(job))
@@ -448,7 +515,10 @@ class Harness:
             seen.add(jid)
             if (self.options.force and jid not in self._ran) or not self.is_done(j):
                 todo.append(j)
-        bar = progress_bar(todo, desc="compare", unit="run", enable=self.options.progress)
+        if self.options.workers is not None or self.options.scheduler is not None:
+            self._run_dask(todo)
+            return [self.job_id(j) for j in jobs]
+        bar: Any = progress_bar(todo, desc="compare", unit="run", enable=self.options.progress)
         for k, job in enumerate(bar):
             if hasattr(bar, "set_postfix_str"):
                 label = f"{job.bundle_key}: {job.method}"
@@ -462,10 +532,44 @@ class Harness:
             self._ran.add(self.job_id(job))
         return [self.job_id(j) for j in jobs]
 
+    def _run_dask(self, todo: list[Job]) -> None:
+        from compare import dask_runner
+
+        if not todo:
+            return
+        client = dask_runner.make_client(self.options.workers, self.options.scheduler)
+        try:
+            dask_runner.run_jobs(self, todo, client, progress=self.options.progress)
+        finally:
+            dask_runner.close_client(client)
+
+    def note_retry(self, job: Job, reason: str) -> None:
+        """Remember that a job's worker died once (kept in its final record)."""
+        self._retries = getattr(self, "_retries", {})
+        self._retries[self.job_id(job)] = reason
+
+    def record(self, job: Job, rec: dict, wall_s: float, isolated: bool) -> dict:
+        """Store one finished job's record and rewrite ``results.json``."""
+        jid = self.job_id(job)
+        retry = getattr(self, "_retries", {}).pop(jid, None)
+        if retry is not None:
+            rec["retried_after"] = retry
+        rec.update({
+            "bundle": job.bundle_key, "method": job.method, "request": job.request_dict(),
+            "solver_version": self.version(job),
+            "depth_path": f"results/{jid}.npz" if rec.get("status") == OK else None,
+            "isolated": isolated,
+            "job_wall_s": wall_s,
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        })
+        self.results["runs"][jid] = rec
+        self._ran.add(jid)
+        self.save()  # after every job: an interrupted run keeps what it finished
+        return rec
+
     def _run_one(self, job: Job) -> dict:
         jid = self.job_id(job)
-        rel = f"results/{jid}.npz"
-        out_npz = str(self.out_dir / rel)
+        out_npz = str(self.out_dir / f"results/{jid}.npz")
         t0 = time.perf_counter()
         if self.options.isolate:
             rec = run_isolated(job, out_npz, self.options.timeout_s,
@@ -475,16 +579,7 @@ class Harness:
                 rec = execute_job(job, out_npz, show_progress=self.options.progress)
             except HndrError as exc:
                 rec = {"status": FAILED, "error": str(exc)}
-        rec.update({
-            "bundle": job.bundle_key, "method": job.method, "request": job.request_dict(),
-            "depth_path": rel if rec.get("status") == OK else None,
-            "isolated": self.options.isolate,
-            "job_wall_s": time.perf_counter() - t0,
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        })
-        self.results["runs"][jid] = rec
-        self.save()  # after every job: an interrupted run keeps what it finished
-        return rec
+        return self.record(job, rec, time.perf_counter() - t0, self.options.isolate)
 
 
 def main_jobs(bundle_paths, keys, targets: dict[str, str], options: CompareOptions) -> list[Job]:

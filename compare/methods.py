@@ -27,6 +27,11 @@ class MethodSpec:
     description : str
     requires : tuple of str
         Importable modules the method needs (checked before running).
+    sources : tuple of str, optional
+        Modules / packages whose source the method's results depend on: their digest
+        is part of the comparison cache key (:func:`compare.harness.solver_version`),
+        so editing or upgrading them re-runs cached results. Default: the target's
+        module.
     takes : tuple of str, optional
         The ``hndr refine`` options the method reads (of :data:`REFINE_OPTIONS`);
         ``None`` = all. Others are refused (:meth:`check_options`) rather than
@@ -38,6 +43,7 @@ class MethodSpec:
     description: str
     requires: tuple[str, ...] = ()
     takes: tuple[str, ...] | None = None
+    sources: tuple[str, ...] | None = None
 
     def check_options(self, given) -> None:
         """Refuse request options the method does not read.
@@ -84,6 +90,11 @@ class MethodSpec:
         return getattr(importlib.import_module(module), func)
 
 
+#: Shared code every method's cached record depends on: bundle reading, geometry,
+#: results, and the metrics and photometric error the record holds.
+_SHARED = ("hndr_classic.bundle", "hndr_classic.geometry", "hndr_classic.result",
+           "hndr_classic.lidar", "hndr_classic.metrics", "hndr_classic.photometric")
+
 #: Request options of ``hndr refine`` a method may or may not read.
 REFINE_OPTIONS = ("frames", "config", "preset", "device", "seed", "resume", "work_dir")
 
@@ -92,12 +103,14 @@ METHODS: dict[str, MethodSpec] = {
     for spec in [
         MethodSpec("zavg", "hndr_classic.lidar:refine_zavg",
                    "LiDAR baseline: all phone depth maps reprojected, averaged, upsampled",
-                   takes=("frames",)),
+                   takes=("frames",), sources=_SHARED),
         MethodSpec("classic", "hndr_classic.explicit.api:refine_classic",
                    "explicit depth-offset + confidence fields, regularised least squares",
-                   takes=("frames", "config", "preset")),
+                   takes=("frames", "config", "preset"),
+                   sources=_SHARED + ("hndr_classic.explicit",)),
         MethodSpec("neural", "hndr_neural.api:refine_neural",
-                   "the paper's implicit coordinate MLP (PyTorch)", requires=("torch",)),
+                   "the paper's implicit coordinate MLP (PyTorch)", requires=("torch",),
+                   sources=_SHARED + ("hndr_neural",)),
     ]
 }
 

@@ -49,3 +49,33 @@ def sleepy_solver(bundle, request):
     """Runs for a minute (for timeout and orphan tests)."""
     time.sleep(60)
     raise AssertionError("should have been stopped")
+
+
+def _kill_my_worker() -> None:
+    """SIGKILL the process that started this job process: under ``--workers`` that is
+    the Dask worker, which dies mid-job as if killed by the OOM killer."""
+    import os
+    import signal
+
+    os.kill(os.getppid(), signal.SIGKILL)
+    time.sleep(30)  # PR_SET_PDEATHSIG ends this process with its parent
+    raise AssertionError("the worker should be dead")
+
+
+def worker_killer(bundle, request):
+    """Kills its Dask worker every time (a job that always runs out of memory)."""
+    _kill_my_worker()
+
+
+def worker_killer_once(bundle, request):
+    """Kills its Dask worker on the first attempt only (marker file in the folder
+    named by ``HNDR_TEST_MARKER_DIR``), then behaves like ``Z_avg``."""
+    import os
+    from pathlib import Path
+
+    marker = Path(os.environ["HNDR_TEST_MARKER_DIR"]) / f"killed-once-{Path(bundle.path).stem}"
+    if not marker.exists():
+        marker.write_text("1")
+        _kill_my_worker()
+    base = refine_zavg(bundle, request)
+    return DepthResult(base.depth, base.confidence, "killonce", base.runtime_s, config={})

@@ -95,10 +95,15 @@ def _cmd_compare(args) -> int:
     if args.frames:
         with load_bundle(args.bundles[0], warn=False) as b:
             frames = parse_frame_spec(args.frames, b.num_frames)
+    if args.workers is not None and args.scheduler is not None:
+        raise HndrError("--workers/--scheduler: give one, not both")
+    if args.in_process and (args.workers is not None or args.scheduler is not None):
+        raise HndrError("--in-process: cannot be combined with --workers/--scheduler")
     options = CompareOptions(
         methods=_methods_arg(args.methods), preset=args.preset, frames=frames,
         seed=args.seed, device=args.device, force=args.force,
         isolate=not args.in_process, timeout_s=args.timeout, progress=not args.quiet,
+        workers=args.workers, scheduler=args.scheduler,
     )
     t0 = time.perf_counter()
     res = run_compare(args.bundles, args.out, options, parse_ablations(args.ablate),
@@ -177,6 +182,11 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=float, default=None, help="per-run limit in seconds")
     p.add_argument("--in-process", action="store_true",
                    help="run methods in this process (faster start; peak RSS less exact)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="run the jobs on a Dask LocalCluster of N worker processes "
+                        "(per-job logs in OUT/logs)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the jobs on an existing Dask cluster, e.g. tcp://host:8786")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_compare)

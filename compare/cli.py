@@ -21,6 +21,7 @@ from hndr_classic.errors import HndrError, fmt_path, one_line
 #: Modules that contribute subcommands, in help order.
 COMMAND_MODULES = [
     "compare.commands.bundle_tools",   # inspect, refine, evaluate
+    "compare.commands.export",         # export
     "hndr_classic.synth.cli",          # synth
     "compare.commands.bench",          # bench
     "compare.commands.compare_cmd",    # compare, demo

@@ -13,7 +13,7 @@ from hndr_classic.lidar import select_frames, z_avg
 from hndr_classic.result import DepthResult, RefineRequest
 from hndr_neural.config import NeuralConfig, load_config
 from hndr_neural.data import build_frame_data
-from hndr_neural.train import Trainer, resolve_device
+from hndr_neural.train import Trainer, refined_poses, resolve_device
 
 
 def bundle_fingerprint(bundle: Bundle, frames: list[int], cfg: NeuralConfig) -> dict:
@@ -67,7 +67,11 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     -------
     DepthResult
         ``depth`` (H, W) metres, ``confidence`` = normalised ``relu(C)``,
-        ``method="neural"``; ``extras`` holds the offset map and the final losses.
+        ``method="neural"``; ``extras`` holds the offset map, ``z_avg`` and, with
+        ``train.refine_poses``, ``"T_qry_from_ref"``: (num_frames, 4, 4) float64,
+        OpenCV axes, every bundle frame's relative pose to the reference as used
+        (the learned ``exp(xi) @ T`` for the trained frames, the stored pose for
+        frames not trained on, identity at the reference).
     """
     request = request or RefineRequest()
     t0 = time.perf_counter()
@@ -91,4 +95,11 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
         "final_lidar_loss": last.get("lidar"),
     })
     extras = {"offset": offset, "z_avg": z0}
+    if cfg.train.refine_poses:
+        ref = trainer.data.frame_ids[0]
+        T_all = np.stack([bundle.T_qry_from_ref(i, ref) for i in range(bundle.num_frames)])
+        learned = refined_poses(trainer.model, trainer.data)
+        for row, i in enumerate(trainer.data.frame_ids):
+            T_all[i] = learned[row]
+        extras["T_qry_from_ref"] = T_all.astype(np.float64)
     return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras)

@@ -43,6 +43,14 @@ class ModelConfig:
     use_offsets : bool
         ``True`` (paper): ``z' = z + relu(C) dz``. ``False``: the paper's "direct
         depth" ablation, ``z' = dz`` (``C`` unused).
+    pe_pi : bool
+        Frequencies ``2^k pi`` (NeRF, the paper's Eq.) or ``2^k`` (public code).
+    coord_norm : str
+        ``"wh"``: ``(u / (W-1), v / (H-1))``, both in [0, 1]; ``"code"``: the public
+        code's ``(u / (H-1), v / (W-1))`` (swapped: a portrait image's ``u`` spans
+        [0, 0.75], ``v`` [0, 1.33]).
+    bias_init : str
+        ``"zero"`` or ``"default"`` (PyTorch's uniform ``+-1/sqrt(fan_in)``, the code).
     """
 
     num_freqs: int = 6
@@ -52,6 +60,9 @@ class ModelConfig:
     hidden_width: int = 256
     hidden_layers: int = 4
     use_offsets: bool = True
+    pe_pi: bool = True
+    coord_norm: str = "wh"
+    bias_init: str = "zero"
 
 
 @dataclass
@@ -76,6 +87,20 @@ class ConfidenceConfig:
         Median filter applied to ``C`` once per epoch (paper 5, code 11; 0 or 1 = off).
     learnable : bool
         Train ``C`` (paper: yes).
+    median_padding : str
+        Border of the median filter: ``"reflect"`` or ``"zero"`` (code).
+    sample : str
+        ``"point"``: ``relu(C(x_r))``, bilinear; ``"patch"`` (code): the ``K x K``
+        patch of ``C`` around ``x_r`` averaged with the *unnormalised* Gaussian
+        ``g`` (peak 1, sigma ``K/5``), ``relu(mean(g * C))`` (~0.245 x a smoothed C
+        at K = 11).
+    init_borders : str
+        ``"reflect"``: same-size filters (reflect borders), ceil max-pool, bilinear
+        upsampling; ``"valid"`` (code): unpadded edge filter and blur, floor
+        max-pool, nearest-neighbour stretch of the smaller map back to ``H x W``.
+    pool_scaling : bool
+        Scale ``pool`` with the image rows (``round(pool H / 1920)``); the code uses
+        the fixed numbers at any size.
     """
 
     init: str = "texture"
@@ -86,6 +111,10 @@ class ConfidenceConfig:
     blur_sigma: float = 15.0
     median_size: int = 5
     learnable: bool = True
+    median_padding: str = "reflect"
+    sample: str = "point"
+    init_borders: str = "reflect"
+    pool_scaling: bool = True
 
 
 @dataclass
@@ -127,6 +156,42 @@ class TrainConfig:
         ``"lidar"`` (paper): phone depth in training, ``Z_avg`` in reconstruction.
         ``"constant_1m"``: the paper's no-LiDAR ablation, ``Z = 1 m`` everywhere
         (use with ``alpha = 0``).
+    loss_weights : str
+        ``"gaussian"``: patch differences weighted by the normalised Gaussian of
+        ``patch_sigma``; ``"uniform"`` (code): plain mean over the ``K x K`` RGB
+        patch (``nn.MSELoss``).
+    out_of_bounds : str
+        ``"drop"``: samples whose patches leave either image (or points behind a
+        camera) are left out of both means; ``"zero"`` (code): bilinear samples
+        outside the image read 0 (``grid_sample`` zero padding) and every sample
+        counts in the means.
+    sample_region : str
+        ``"inside"``: centres uniform in ``[m, W-1-m] x [m, H-1-m]``; ``"code"``:
+        ``m + U(0, 1) (W - 2m)`` (up to ``W - m``), as the code's random coords.
+    refined_intrinsics : str
+        Camera of the refined point's round trip: ``"own"`` (unproject the
+        reference pixel with ``K_r``, project with ``K_q``) or ``"code"`` (the code
+        unprojects with ``K_q`` and projects with ``K_r``; equal when all frames
+        share ``K``).
+    refine_poses : bool
+        Learn a small 6-DoF correction of every query frame's relative pose,
+        ``T_qry_from_ref <- exp(xi) T_qry_from_ref``, with a Gaussian prior.
+    pose_sigma_t_mm, pose_sigma_t_frac : float
+        Prior std of each translation component: ``mm / 1000 + frac * |t|`` metres
+        with ``|t|`` the frame's stored baseline to the reference.
+    pose_sigma_rot_deg : float
+        Prior std of each rotation component (degrees).
+    pose_lr : float
+        Adam learning rate of the corrections in units of their prior sigmas.
+    pose_noise_px : float
+        Photometric noise std (grey levels, 0-255) that sets how strongly the
+        data outweighs the prior: the prior enters the loss as
+        ``0.5 |xi / sigma|^2 * 2 s^2 / (3 M)`` with ``s = pose_noise_px / 255``
+        (one independent colour observation per sampled patch).
+    pose_warmup_epochs : int
+        Coarse-to-fine (BARF-style): the MLP's positional-encoding frequencies
+        are switched on one by one over this many epochs while the poses settle
+        (0 = off).
     """
 
     epochs: int = 200
@@ -143,6 +208,41 @@ class TrainConfig:
     shuffle: bool = True
     downscale: int = 1
     lidar_init: str = "lidar"
+    loss_weights: str = "gaussian"
+    out_of_bounds: str = "drop"
+    sample_region: str = "inside"
+    refined_intrinsics: str = "own"
+    refine_poses: bool = False
+    pose_sigma_t_mm: float = 0.1
+    pose_sigma_t_frac: float = 0.03
+    pose_sigma_rot_deg: float = 0.01
+    pose_lr: float = 0.05
+    pose_noise_px: float = 2.0
+    pose_warmup_epochs: int = 0
+
+
+@dataclass
+class ReconConfig:
+    """The final query of the trained model (does not change the weights).
+
+    Attributes
+    ----------
+    grid : str
+        ``"pixels"``: every pixel of the bundle's reference image; ``"notebook"``:
+        the public reconstruction notebook's ``rows x cols`` grid
+        (``linspace(0, H-1, rows) x linspace(0, W-1, cols)``), bilinearly resized
+        (corner-aligned) to the bundle's image size.
+    rows, cols : int
+        Size of the notebook grid (480 x 360).
+    jitter : bool
+        Add the training jitter (``train.jitter_px``) to the MLP's pixel inputs in
+        reconstruction too, as the code does in every forward pass.
+    """
+
+    grid: str = "pixels"
+    rows: int = 480
+    cols: int = 360
+    jitter: bool = False
 
 
 @dataclass
@@ -187,13 +287,14 @@ class NeuralConfig:
     ----------
     preset : str
         Name of the preset it started from (informational).
-    model, confidence, train, runtime : the sections above.
+    model, confidence, train, recon, runtime : the sections above.
     """
 
     preset: str = "paper"
     model: ModelConfig = field(default_factory=ModelConfig)
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    recon: ReconConfig = field(default_factory=ReconConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     # ----------------------------------------------------------------- helpers
@@ -205,13 +306,14 @@ class NeuralConfig:
         """Fields that determine the trained weights (checked on ``--resume``)."""
         d = self.to_dict()
         d.pop("runtime")
+        d.pop("recon")
         d.pop("preset")
         d["train"].pop("epochs")  # a resumed run may be extended
         return d
 
     def validate(self) -> NeuralConfig:
         """Check every value; raise :class:`ConfigError` naming the first bad key."""
-        m, c, t, r = self.model, self.confidence, self.train, self.runtime
+        m, c, t, r, q = self.model, self.confidence, self.train, self.runtime, self.recon
         _int(m.num_freqs, "model.num_freqs", 0, 20)
         _bool(m.include_input, "model.include_input")
         _bool(m.use_rgb, "model.use_rgb")
@@ -219,6 +321,9 @@ class NeuralConfig:
         _int(m.hidden_width, "model.hidden_width", 1, 8192)
         _int(m.hidden_layers, "model.hidden_layers", 0, 64)
         _bool(m.use_offsets, "model.use_offsets")
+        _bool(m.pe_pi, "model.pe_pi")
+        _choice(m.coord_norm, "model.coord_norm", ("wh", "code"))
+        _choice(m.bias_init, "model.bias_init", ("zero", "default"))
         if not m.include_input and m.num_freqs == 0 and not m.use_rgb:
             raise ConfigError("model: the MLP has no input (num_freqs = 0, no raw input, no RGB)")
         _choice(c.init, "confidence.init", ("texture", "constant"))
@@ -231,6 +336,10 @@ class NeuralConfig:
         if c.median_size > 1 and c.median_size % 2 == 0:
             raise ConfigError(f"confidence.median_size: must be odd (or 0 = off), got {c.median_size}")
         _bool(c.learnable, "confidence.learnable")
+        _choice(c.median_padding, "confidence.median_padding", ("reflect", "zero"))
+        _choice(c.sample, "confidence.sample", ("point", "patch"))
+        _choice(c.init_borders, "confidence.init_borders", ("reflect", "valid"))
+        _bool(c.pool_scaling, "confidence.pool_scaling")
         _int(t.epochs, "train.epochs", 0, 100000)
         _num(t.lr, "train.lr", 0.0, 1.0, strict_low=True)
         _num(t.lr_decay, "train.lr_decay", 0.0, 1.0, strict_low=True)
@@ -247,6 +356,24 @@ class NeuralConfig:
         _bool(t.shuffle, "train.shuffle")
         _int(t.downscale, "train.downscale", 1, 16)
         _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
+        _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
+        _choice(t.out_of_bounds, "train.out_of_bounds", ("drop", "zero"))
+        _choice(t.sample_region, "train.sample_region", ("inside", "code"))
+        _choice(t.refined_intrinsics, "train.refined_intrinsics", ("own", "code"))
+        _bool(t.refine_poses, "train.refine_poses")
+        _num(t.pose_sigma_t_mm, "train.pose_sigma_t_mm", 0.0, None)
+        _num(t.pose_sigma_t_frac, "train.pose_sigma_t_frac", 0.0, None)
+        if t.pose_sigma_t_mm == 0 and t.pose_sigma_t_frac == 0:
+            raise ConfigError("train.pose_sigma_t_mm: the translation prior needs a "
+                              "positive sigma (pose_sigma_t_mm or pose_sigma_t_frac)")
+        _num(t.pose_sigma_rot_deg, "train.pose_sigma_rot_deg", 0.0, None, strict_low=True)
+        _num(t.pose_lr, "train.pose_lr", 0.0, 10.0, strict_low=True)
+        _num(t.pose_noise_px, "train.pose_noise_px", 0.0, None, strict_low=True)
+        _int(t.pose_warmup_epochs, "train.pose_warmup_epochs", 0, 100000)
+        _choice(q.grid, "recon.grid", ("pixels", "notebook"))
+        _int(q.rows, "recon.rows", 2, 1 << 15)
+        _int(q.cols, "recon.cols", 2, 1 << 15)
+        _bool(q.jitter, "recon.jitter")
         _choice(r.device, "runtime.device", ("auto", "cpu", "cuda"))
         _int(r.recon_chunk, "runtime.recon_chunk", 1, 1 << 24)
         _int(r.checkpoint_every, "runtime.checkpoint_every", 1, 100000)
@@ -318,10 +445,40 @@ def quick_config() -> NeuralConfig:
     return cfg
 
 
-PRESETS = {"paper": paper_config, "quick": quick_config}
+def official_config() -> NeuralConfig:
+    """The public code (princeton-computational-imaging/HNDR), element by element.
+
+    Its scalar hyperparameters are ``paper``'s (lr 5e-5, decay 0.985, 200 epochs,
+    M = 4096, K = 11, alpha = 0.01, L = 6); the elements where the code differs
+    from the paper's text (see ``docs/neural-solver.md``, the table with file:line
+    references) are switched to the code's. The notebook's 480 x 360 reconstruction
+    grid is ``recon.grid = "notebook"``; every pixel is queried by default so the
+    result is comparable pixel for pixel.
+    """
+    cfg = NeuralConfig(preset="official")
+    m, c, t, q = cfg.model, cfg.confidence, cfg.train, cfg.recon
+    m.pe_pi = False
+    m.coord_norm = "code"
+    m.bias_init = "default"
+    m.rgb_source = "reference"
+    c.median_size = 11
+    c.median_padding = "zero"
+    c.sample = "patch"
+    c.init_borders = "valid"
+    c.pool_scaling = False
+    t.loss_weights = "uniform"
+    t.out_of_bounds = "zero"
+    t.sample_region = "code"
+    t.refined_intrinsics = "code"
+    t.refine_poses = False
+    q.jitter = True
+    return cfg
+
+
+PRESETS = {"paper": paper_config, "quick": quick_config, "official": official_config}
 
 _SECTIONS = {"model": ModelConfig, "confidence": ConfidenceConfig,
-             "train": TrainConfig, "runtime": RuntimeConfig}
+             "train": TrainConfig, "recon": ReconConfig, "runtime": RuntimeConfig}
 
 
 def _field_index() -> dict[str, tuple[str, str]]:
@@ -402,7 +559,7 @@ def load_config(preset: str | None = None, config_path: str | Path | None = None
     Parameters
     ----------
     preset : str, optional
-        ``"paper"`` (default) or ``"quick"``.
+        ``"paper"`` (default), ``"quick"`` or ``"official"``.
     config_path : path-like, optional
         JSON file of fields (nested, dotted or bare names); may hold ``"preset"``.
     overrides : dict, optional

@@ -221,6 +221,76 @@ def sample_patches_window(image_flat: torch.Tensor, shape: tuple[int, int], u: t
     return out.reshape(M, K * K, C), valid
 
 
+def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
+                               u: torch.Tensor, v: torch.Tensor, patch_size: int,
+                               win_offsets: torch.Tensor | None = None,
+                               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``K x K`` patches with zero padding: bilinear samples whose neighbours lie
+    outside the image read 0 for those neighbours, as ``F.grid_sample(...,
+    padding_mode="zeros", align_corners=True)`` (the public code's sampler).
+
+    Same window gather as :func:`sample_patches_window`, without clamping the
+    centre; a neighbour outside ``[0, W-1] x [0, H-1]`` is masked to 0.
+
+    Parameters
+    ----------
+    image_flat : (H*W, C) tensor
+    shape : (H, W)
+    u, v : (M,) tensors
+        Patch centres; non-finite centres give all-zero patches.
+    patch_size : int
+    win_offsets : ignored (kept for a call signature like :func:`sample_patches_window`)
+
+    Returns
+    -------
+    patches : (M, K*K, C) tensor
+        Row-major, differentiable in ``u, v`` and a float ``image_flat``.
+    finite : (M,) bool tensor
+        The centre was finite.
+    """
+    H, W = shape
+    K = patch_size
+    r = (K - 1) // 2
+    finite = torch.isfinite(u) & torch.isfinite(v)
+    # Far-away centres only need to land outside the image; clamping keeps the
+    # integer arithmetic bounded without changing which neighbours are inside.
+    far = float(2 * (H + W + K))
+    uc = torch.nan_to_num(u, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    vc = torch.nan_to_num(v, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    with torch.no_grad():
+        u0 = torch.floor(uc)
+        v0 = torch.floor(vc)
+        d = torch.arange(K + 1, device=u.device)
+        cols = u0.long()[:, None] - r + d[None, :]                 # (M, K+1)
+        rows = v0.long()[:, None] - r + d[None, :]
+        inside = (((rows >= 0) & (rows < H))[:, :, None]
+                  & ((cols >= 0) & (cols < W))[:, None, :])        # (M, K+1, K+1)
+        idx = (rows.clamp(0, H - 1)[:, :, None] * W
+               + cols.clamp(0, W - 1)[:, None, :]).reshape(-1)
+    M = u.shape[0]
+    C = image_flat.shape[1]
+    win = image_flat.index_select(0, idx).to(u.dtype).view(M, K + 1, K + 1, C)
+    win = win * inside[..., None].to(u.dtype)
+    fu = (uc - u0).view(M, 1, 1, 1)
+    fv = (vc - v0).view(M, 1, 1, 1)
+    rows_i = torch.lerp(win[:, :, :-1], win[:, :, 1:], fu)
+    out = torch.lerp(rows_i[:, :-1], rows_i[:, 1:], fv)
+    out = out.reshape(M, K * K, C)
+    out = torch.where(finite[:, None, None], out, out.new_zeros(()))
+    return out, finite
+
+
+def unnormalised_gaussian_tensor(patch_size: int, sigma: float | None = None, device=None,
+                                 dtype=torch.float32) -> torch.Tensor:
+    """The public code's ``gkern``: ``exp(-d^2 / (2 sigma^2))`` with peak 1 (not
+    normalised), sigma ``K / 5`` by default, flattened row-major to (K*K,)."""
+    sigma = patch_size / 5.0 if sigma is None else float(sigma)
+    r = (patch_size - 1) // 2
+    d = np.arange(-r, r + 1, dtype=np.float64)
+    g = np.exp(-(d[:, None] ** 2 + d[None, :] ** 2) / (2.0 * sigma**2))
+    return torch.as_tensor(g.ravel(), dtype=dtype, device=device)
+
+
 def patch_offset_tensor(patch_size: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Offsets of :func:`hndr_classic.geometry.sampling.patch_offsets` as a tensor."""
     return torch.as_tensor(patch_offsets(patch_size), dtype=dtype, device=device)

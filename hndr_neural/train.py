@@ -25,9 +25,10 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -45,11 +46,13 @@ from hndr_neural.geometry import (
     project,
     ray_directions,
     sample_patches_window,
+    sample_patches_window_zero,
     transform_points,
+    unnormalised_gaussian_tensor,
     unproject,
     window_offsets,
 )
-from hndr_neural.model import OffsetMLP, initial_confidence, median_filter
+from hndr_neural.model import OffsetMLP, initial_confidence, median_filter, normalise_pixels
 
 CHECKPOINT_NAME = "checkpoint.pt"
 LOSS_LOG_NAME = "losses.csv"
@@ -57,28 +60,140 @@ CHECKPOINT_VERSION = 1
 
 
 class DepthModel(nn.Module):
-    """The offset MLP and the explicit confidence map ``C`` (working image size).
+    """The offset MLP, the explicit confidence map ``C`` (working image size) and,
+    with ``train.refine_poses``, the pose corrections of the query frames.
 
     Parameters
     ----------
     cfg : NeuralConfig
     conf_init : (H, W) float32 array
+    pose_sigmas : (N, 2) array, optional
+        Prior std of every row's translation (m) and rotation (rad) correction;
+        required with ``train.refine_poses``.
     """
 
-    def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray):
+    def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray,
+                 pose_sigmas: np.ndarray | None = None):
         super().__init__()
         self.mlp = OffsetMLP(cfg.model)
         self.confidence = nn.Parameter(torch.from_numpy(np.ascontiguousarray(conf_init)),
                                        requires_grad=cfg.confidence.learnable)
+        self.conf_sample = cfg.confidence.sample
+        self.zero_pad = cfg.train.out_of_bounds == "zero"
+        K = cfg.train.patch_size
+        self.patch_size = K
+        self.register_buffer("conf_kernel", unnormalised_gaussian_tensor(K, cfg.train.patch_sigma))
+        self.pose_delta: nn.ParameterList | None = None
+        if cfg.train.refine_poses:
+            if pose_sigmas is None:
+                raise ConfigError("train.refine_poses: needs the frames' pose prior sigmas")
+            # One (6,) parameter per row, in units of the prior sigmas: a step touches
+            # one frame, and Adam skips parameters without a gradient, so the other
+            # frames' corrections do not drift on stale momentum.
+            self.pose_delta = nn.ParameterList(
+                [nn.Parameter(torch.zeros(6)) for _ in range(len(pose_sigmas))])
+            self.register_buffer("pose_sigmas", torch.as_tensor(pose_sigmas, dtype=torch.float32))
 
     @property
     def conf_shape(self) -> tuple[int, int]:
         return tuple(self.confidence.shape)
 
     def confidence_at(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """``relu(C)`` bilinearly sampled at working-size pixels, (...)."""
-        c, _ = bilinear_sample(self.confidence.reshape(-1), self.conf_shape, u, v)
-        return torch.relu(c)
+        """``relu`` of ``C`` sampled at working-size pixels, (M,).
+
+        ``confidence.sample = "point"``: bilinear ``C(x_r)``. ``"patch"`` (the
+        public code): ``mean(g * C_patch)`` over the ``K x K`` patch around ``x_r``
+        with the unnormalised Gaussian ``g`` (peak 1), zero-padded when
+        ``train.out_of_bounds = "zero"``; relu after the average.
+        """
+        flat = self.confidence.reshape(-1)
+        if self.conf_sample == "point":
+            c, _ = bilinear_sample(flat, self.conf_shape, u, v)
+            return torch.relu(c)
+        sampler = sample_patches_window_zero if self.zero_pad else sample_patches_window
+        patch, _ = sampler(flat[:, None], self.conf_shape, u.reshape(-1), v.reshape(-1),
+                           self.patch_size)
+        c = (patch[..., 0] * self.conf_kernel.to(patch.dtype)).mean(dim=-1)
+        return torch.relu(c).reshape(u.shape)
+
+    def pose_correction(self, row: int) -> torch.Tensor | None:
+        """``exp(xi)`` of row ``row``, (4, 4), or ``None`` without pose refinement.
+
+        ``xi = (t, w)`` = the parameter times the row's sigmas; the rotation is the
+        second-order small-angle Rodrigues form ``I + [w]x + [w]x^2 / 2`` (error
+        ``|w|^3 / 6``: 2e-13 at 0.01 deg), the translation ``t`` directly.
+        """
+        if self.pose_delta is None or row == 0:
+            return None
+        p = self.pose_delta[row]
+        t = p[:3] * self.pose_sigmas[row, 0]
+        w = p[3:] * self.pose_sigmas[row, 1]
+        zero = w.new_zeros(())
+        wx = torch.stack([torch.stack([zero, -w[2], w[1]]),
+                          torch.stack([w[2], zero, -w[0]]),
+                          torch.stack([-w[1], w[0], zero])])
+        R = torch.eye(3, dtype=w.dtype, device=w.device) + wx + 0.5 * (wx @ wx)
+        top = torch.cat([R, t[:, None]], dim=1)
+        bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=w.dtype, device=w.device)
+        return torch.cat([top, bottom], dim=0)
+
+    def pose_prior(self, row: int) -> torch.Tensor:
+        """``0.5 |xi / sigma|^2`` of row ``row`` (0 without pose refinement)."""
+        if self.pose_delta is None or row == 0:
+            return self.confidence.new_zeros(())
+        return 0.5 * self.pose_delta[row].square().sum()
+
+
+def relative_poses(model: DepthModel, data: FrameData, row: int,
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(T_qry_from_ref, T_ref_from_qry)`` of a row, with its learned correction
+    ``exp(xi) @ T_qry_from_ref`` when poses are refined (differentiable)."""
+    corr = model.pose_correction(row)
+    if corr is None:
+        return data.T_qry_from_ref[row], data.T_ref_from_qry[row]
+    T_qr = corr.to(data.T_qry_from_ref.dtype) @ data.T_qry_from_ref[row]
+    R, t = T_qr[:3, :3], T_qr[:3, 3]
+    Rt = R.T
+    T_rq = torch.cat([torch.cat([Rt, -(Rt @ t)[:, None]], dim=1), T_qr[3:]], dim=0)
+    return T_qr, T_rq
+
+
+def refined_poses(model: DepthModel, data: FrameData) -> np.ndarray:
+    """Every row's (corrected) ``T_qry_from_ref`` as float64, (N, 4, 4)."""
+    with torch.no_grad():
+        out = [relative_poses(model, data, row)[0].double().cpu().numpy()
+               for row in range(len(data.frame_ids))]
+    out[0] = np.eye(4)
+    return np.stack(out)
+
+
+def pose_prior_sigmas(data: FrameData, cfg: NeuralConfig) -> np.ndarray:
+    """Prior std of every row's translation (m) and rotation (rad) correction.
+
+    Translation: ``pose_sigma_t_mm / 1000 + pose_sigma_t_frac * |t_q|`` with
+    ``|t_q|`` the row's stored baseline (so a path-scale error of a few percent is
+    inside the prior); rotation: ``pose_sigma_rot_deg``. Row 0 (the reference) is
+    the gauge and never corrected.
+    """
+    t = cfg.train
+    base = torch.linalg.norm(data.T_qry_from_ref[:, :3, 3].double(), dim=1).cpu().numpy()
+    sig_t = t.pose_sigma_t_mm * 1e-3 + t.pose_sigma_t_frac * base
+    sig_r = np.full_like(sig_t, math.radians(t.pose_sigma_rot_deg))
+    return np.stack([sig_t, sig_r], axis=1)
+
+
+def band_weights(cfg: NeuralConfig, epoch: float, device=None) -> torch.Tensor | None:
+    """Coarse-to-fine weights of the encoding's frequencies at ``epoch`` (BARF:
+    ``(1 - cos(pi clamp(a - k, 0, 1))) / 2`` with ``a = L epoch / warmup``), or
+    ``None`` when the schedule is off or finished."""
+    warm = cfg.train.pose_warmup_epochs
+    L = cfg.model.num_freqs
+    if warm <= 0 or L == 0 or epoch >= warm:
+        return None
+    a = L * float(epoch) / warm
+    k = torch.arange(L, dtype=torch.float64)
+    w = (1.0 - torch.cos(math.pi * (a - k).clamp(0.0, 1.0))) / 2.0
+    return w.to(device=device, dtype=torch.float32)
 
 
 @dataclass
@@ -105,7 +220,8 @@ def resolve_device(name: str | None) -> torch.device:
 
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
-                  win_offsets: torch.Tensor) -> StepResult | None:
+                  win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
+                  ) -> StepResult | None:
     """Loss of one backward-forward projection step on query row ``row``.
 
     Parameters
@@ -117,9 +233,13 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     cfg : NeuralConfig
     gen : torch.Generator
         CPU generator: draws are identical on every device.
-    weights : (K*K,) tensor, sums to 1
+    weights : (K*K,) tensor
+        Per-sample patch weights summing to 1 (normalised Gaussian, or uniform
+        ``1 / K^2`` for ``train.loss_weights = "uniform"``).
     win_offsets : tensor
         :func:`hndr_neural.geometry.window_offsets` for the working width.
+    bands : (L,) tensor, optional
+        Coarse-to-fine weights of the encoding (:func:`band_weights`).
 
     Returns
     -------
@@ -134,33 +254,44 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     m = cfg.patch_margin
     draws = torch.rand((2, M), generator=gen, dtype=torch.float64)
     jitter = torch.randn((2, M), generator=gen, dtype=torch.float64) * t.jitter_px
-    u = (m + draws[0] * max(W - 1 - 2 * m, 0.0)).to(dev, dtype)
-    v = (m + draws[1] * max(H - 1 - 2 * m, 0.0)).to(dev, dtype)
+    # "code": m + U(0,1) (W - 2m), the public code's get_random_coords.
+    span = 0.0 if t.sample_region == "code" else 1.0
+    u = (m + draws[0] * max(W - span - 2 * m, 0.0)).to(dev, dtype)
+    v = (m + draws[1] * max(H - span - 2 * m, 0.0)).to(dev, dtype)
     jitter = jitter.to(dev, dtype)
+    zero_pad = t.out_of_bounds == "zero"
+    sampler = sample_patches_window_zero if zero_pad else sample_patches_window
 
     K_q, K_r = data.K[row], data.K[0]
+    # The refined point's round trip: the code unprojects the reference pixel with
+    # the query's K and projects into the query with the reference's K.
+    K_up, K_down = (K_q, K_r) if t.refined_intrinsics == "code" else (K_r, K_q)
     img_q, img_r = data.images[row], data.images[0]
-    with torch.no_grad():
+    T_qr, T_rq = relative_poses(model, data, row)
+    refine = model.pose_delta is not None
+    # Without pose refinement nothing before the MLP depends on a parameter.
+    with (nullcontext() if refine else torch.no_grad()):
         ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
         z_q, _ = bilinear_sample(data.depths[row], data.depth_shape, ud, vd)
         if t.lidar_init == "constant_1m":   # the paper's no-LiDAR ablation
             z_q = torch.ones_like(z_q)
         points_q = unproject(u, v, z_q, K_q)
-        points_r = transform_points(data.T_ref_from_qry[row], points_q)
+        points_r = transform_points(T_rq, points_q)
         z_r = points_r[:, 2]
         u_r, v_r = project(points_r, K_r)
         K = t.patch_size
-        patch_r, valid_r = sample_patches_window(img_r, data.shape, u_r, v_r, K, win_offsets)
+        patch_r, valid_r = sampler(img_r, data.shape, u_r, v_r, K, win_offsets)
         if t.offset_direction == "ray":
-            rays = ray_directions(u_r, v_r, K_r)
+            rays = ray_directions(u_r, v_r, K_up)
         if cfg.model.rgb_source == "query":
             rgb, _ = bilinear_sample(img_q, data.shape, u, v)
         else:
             rgb = patch_r[:, (K * K) // 2]
         rgb = rgb / 255.0
-        inputs = torch.stack([(u_r + jitter[0]) / (W - 1), (v_r + jitter[1]) / (H - 1), z_r],
-                             dim=-1)
-    dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None)
+        un, vn = normalise_pixels(u_r + jitter[0], v_r + jitter[1], data.shape,
+                                  cfg.model.coord_norm)
+        inputs = torch.stack([un, vn, z_r], dim=-1)
+    dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None, bands)
     if cfg.model.use_offsets:
         z_new = torch.clamp(z_r + model.confidence_at(u_r, v_r) * dz, min=t.min_depth)
     else:   # the paper's "direct depth" ablation
@@ -169,15 +300,20 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         points_f = rays * z_new[:, None]
     else:
         points_f = torch.cat([points_r[:, :2], z_new[:, None]], dim=-1)
-    points_fq = transform_points(data.T_qry_from_ref[row], points_f)
-    u_f, v_f = project(points_fq, K_q)
-    patch_f, valid_f = sample_patches_window(img_q, data.shape, u_f, v_f, K, win_offsets)
-    valid = (valid_r & valid_f & (z_r > t.min_depth)
-             & (points_fq[:, 2] > 0) & torch.isfinite(z_q))
+    points_fq = transform_points(T_qr, points_f)
+    u_f, v_f = project(points_fq, K_down)
+    patch_f, valid_f = sampler(img_q, data.shape, u_f, v_f, K, win_offsets)
+    if zero_pad:
+        # The code keeps every sample; only non-finite ones (a point at z = 0) are
+        # left out, which the code would turn into NaN.
+        valid = valid_r & valid_f & torch.isfinite(z_q) & torch.isfinite(z_r)
+    else:
+        valid = (valid_r & valid_f & (z_r > t.min_depth)
+                 & (points_fq[:, 2] > 0) & torch.isfinite(z_q))
     n_valid = int(valid.sum())
     if n_valid == 0:
         return None
-    # Gaussian-weighted squared colour difference, mean over RGB, in [0, 1] units.
+    # Weighted squared colour difference, mean over RGB, in [0, 1] units.
     diff = patch_f - patch_r
     diff2 = (diff * diff).sum(dim=-1)                                # (M, K*K)
     photo_each = (diff2 @ weights) * (1.0 / (3 * 255.0**2))          # (M,)
@@ -187,6 +323,9 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     photo = torch.where(valid, photo_each, zero).sum() / n_valid
     lidar = torch.where(valid, (points_fq[:, 2] - z_q).square(), zero).sum() / n_valid
     loss = photo + t.alpha * lidar
+    if refine:
+        s_pix = t.pose_noise_px / 255.0
+        loss = loss + model.pose_prior(row) * (2.0 * s_pix**2 / (3.0 * M))
     return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
 
 
@@ -247,16 +386,25 @@ class Trainer:
                               f"least {need} px, the working size is {data.shape}")
         dtype = data.K.dtype
         conf0 = initial_confidence(data.image_ref, cfg.confidence)
+        sig = pose_prior_sigmas(data, cfg) if cfg.train.refine_poses else None
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            self.model = DepthModel(cfg, conf0).to(self.device, dtype)
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(params, lr=cfg.train.lr)
+            self.model = DepthModel(cfg, conf0, sig).to(self.device, dtype)
+        pose_ids = ({id(p) for p in self.model.pose_delta}
+                    if self.model.pose_delta is not None else set())
+        params = [p for p in self.model.parameters() if p.requires_grad and id(p) not in pose_ids]
+        groups: list[dict] = [{"params": params, "lr": cfg.train.lr}]
+        if self.model.pose_delta is not None:
+            groups.append({"params": list(self.model.pose_delta)[1:], "lr": cfg.train.pose_lr})
+        self.optimizer = torch.optim.Adam(groups, lr=cfg.train.lr)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer,
                                                                 gamma=cfg.train.lr_decay)
         self.win_offsets = window_offsets(cfg.train.patch_size, data.shape[1], self.device)
-        self.weights = patch_weight_tensor(cfg.train.patch_size, cfg.train.patch_sigma,
-                                           self.device, dtype)
+        K = cfg.train.patch_size
+        if cfg.train.loss_weights == "uniform":   # nn.MSELoss over the whole patch
+            self.weights = torch.full((K * K,), 1.0 / (K * K), dtype=dtype, device=self.device)
+        else:
+            self.weights = patch_weight_tensor(K, cfg.train.patch_sigma, self.device, dtype)
         self.epoch = 0
         self.history: list[dict] = []
         if resume:
@@ -339,9 +487,10 @@ class Trainer:
         zero = torch.zeros((), dtype=self.data.K.dtype, device=self.device)
         sums = {"photometric": zero.clone(), "lidar": zero.clone(), "steps": 0}
         self.model.train()
+        bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
             res = training_step(self.model, self.data, row, cfg, gen, self.weights,
-                                self.win_offsets)
+                                self.win_offsets, bands)
             if res is None:
                 continue
             self.optimizer.zero_grad(set_to_none=True)
@@ -353,7 +502,8 @@ class Trainer:
         if cfg.confidence.median_size > 1 and cfg.confidence.learnable:
             with torch.no_grad():
                 self.model.confidence.copy_(
-                    median_filter(self.model.confidence, cfg.confidence.median_size))
+                    median_filter(self.model.confidence, cfg.confidence.median_size,
+                                  padding=cfg.confidence.median_padding))
         self.scheduler.step()
         n = max(sums["steps"], 1)
         sums["photometric"] = float(sums["photometric"])
@@ -420,8 +570,14 @@ class Trainer:
     @torch.no_grad()
     def reconstruct(self, z_init: np.ndarray, chunk: int | None = None,
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Query the model on every pixel of the reference grid (paper "Final
-        reconstruction"): inputs are the pixel, ``Z_avg`` and ``I_r``.
+        """Query the model on the reference grid (paper "Final reconstruction"):
+        inputs are the pixel, ``Z_avg`` and ``I_r``.
+
+        ``recon.grid = "pixels"``: every pixel of ``z_init``'s grid; ``"notebook"``:
+        the public notebook's ``recon.rows x recon.cols`` corner-aligned grid over
+        the working image, resized (bilinear, corner-aligned) to ``z_init``'s size.
+        ``recon.jitter`` adds the training jitter to the MLP's pixel inputs, as the
+        code's every forward pass does (seeded by the run's seed).
 
         Parameters
         ----------
@@ -440,12 +596,15 @@ class Trainer:
         offset : (H0, W0) float32 array
             ``depth - z_init`` (``relu(C) dz`` unless clamped), metres.
         """
-        return reconstruct_depth(self.model, self.data, z_init, self.cfg, chunk)
+        return reconstruct_depth(self.model, self.data, z_init, self.cfg, chunk,
+                                 seed=self.seed,
+                                 bands=band_weights(self.cfg, self.epoch, self.device))
 
 
 @torch.no_grad()
 def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
-                      cfg: NeuralConfig, chunk: int | None = None):
+                      cfg: NeuralConfig, chunk: int | None = None, seed: int = 0,
+                      bands: torch.Tensor | None = None):
     """See :meth:`Trainer.reconstruct`."""
     model.eval()
     dev = data.images.device
@@ -453,34 +612,71 @@ def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
     H0, W0 = z_init.shape
     H, W = data.shape
     s = H / H0
+    rc = cfg.recon
+    notebook = rc.grid == "notebook"
+    R_out, C_out = (rc.rows, rc.cols) if notebook else (H0, W0)
     chunk = int(chunk or cfg.runtime.recon_chunk)
-    rows_per_chunk = max(1, chunk // W0)
+    rows_per_chunk = max(1, chunk // C_out)
     z_all = torch.from_numpy(np.ascontiguousarray(z_init, dtype=np.float32))
-    cmax = float(torch.relu(model.confidence).max())
-    depth = np.empty((H0, W0), np.float32)
-    conf = np.empty((H0, W0), np.float32)
-    offset = np.empty((H0, W0), np.float32)
-    cols = torch.arange(W0, dtype=dtype, device=dev)
-    for r0 in range(0, H0, rows_per_chunk):
-        r1 = min(H0, r0 + rows_per_chunk)
-        rows = torch.arange(r0, r1, dtype=dtype, device=dev)
-        v0, u0 = torch.meshgrid(rows, cols, indexing="ij")
-        uw = ((u0 + 0.5) * s - 0.5).reshape(-1)
-        vw = ((v0 + 0.5) * s - 0.5).reshape(-1)
-        z = z_all[r0:r1].reshape(-1).to(dev, dtype)
-        rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
-        inputs = torch.stack([uw / (W - 1), vw / (H - 1), z], dim=-1)
+    z_flat = z_all.reshape(-1).to(dev, dtype)
+    if model.conf_sample == "point":
+        cmax = float(torch.relu(model.confidence).max())
+    else:   # the patch average's own maximum is what scales the output map
+        cmax = -1.0
+    depth = np.empty((R_out, C_out), np.float32)
+    conf = np.empty((R_out, C_out), np.float32)
+    if notebook:   # torch.linspace(0, W-1, cols): the code's get_visualization grid
+        cols = torch.linspace(0, W - 1, C_out, dtype=torch.float64).to(dev, dtype)
+        all_rows = torch.linspace(0, H - 1, R_out, dtype=torch.float64).to(dev, dtype)
+    else:
+        cols = ((torch.arange(W0, dtype=torch.float64) + 0.5) * s - 0.5).to(dev, dtype)
+        all_rows = ((torch.arange(H0, dtype=torch.float64) + 0.5) * s - 0.5).to(dev, dtype)
+    gen = epoch_generator(seed, -1) if rc.jitter else None
+    zero_pad = cfg.train.out_of_bounds == "zero"
+    for r0 in range(0, R_out, rows_per_chunk):
+        r1 = min(R_out, r0 + rows_per_chunk)
+        vw, uw = torch.meshgrid(all_rows[r0:r1], cols, indexing="ij")
+        uw = uw.reshape(-1)
+        vw = vw.reshape(-1)
+        if notebook:   # Z_avg sampled at the grid points (its pixels are area-aligned)
+            z, _ = bilinear_sample(z_flat, (H0, W0), (uw + 0.5) / s - 0.5, (vw + 0.5) / s - 0.5)
+        else:
+            z = z_flat[r0 * W0:r1 * W0]
+        if zero_pad:
+            rgb = sample_patches_window_zero(data.images[0], data.shape, uw, vw, 1)[0][:, 0]
+        else:
+            rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
+        un, vn = uw, vw
+        if gen is not None:
+            jit = (torch.randn((2, uw.numel()), generator=gen, dtype=torch.float64)
+                   * cfg.train.jitter_px).to(dev, dtype)
+            un, vn = uw + jit[0], vw + jit[1]
+        un, vn = normalise_pixels(un, vn, data.shape, cfg.model.coord_norm)
+        inputs = torch.stack([un, vn, z], dim=-1)
         c = model.confidence_at(uw, vw)
-        dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None)
+        dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None, bands)
         if cfg.model.use_offsets:
             zn = torch.clamp(z + c * dz, min=cfg.train.min_depth)
         else:
             zn = torch.clamp(dz, min=cfg.train.min_depth)
-        off = zn - z
-        depth[r0:r1] = zn.reshape(r1 - r0, W0).float().cpu().numpy()
-        conf[r0:r1] = (c / cmax if cmax > 0 else c).reshape(r1 - r0, W0).float().cpu().numpy()
-        offset[r0:r1] = off.reshape(r1 - r0, W0).float().cpu().numpy()
+        depth[r0:r1] = zn.reshape(r1 - r0, C_out).float().cpu().numpy()
+        conf[r0:r1] = c.reshape(r1 - r0, C_out).float().cpu().numpy()
+    if cmax < 0:
+        cmax = float(conf.max())
+    conf = conf / cmax if cmax > 0 else conf
+    if (R_out, C_out) != (H0, W0):
+        depth = _resize_corner_aligned(depth, (H0, W0))
+        conf = _resize_corner_aligned(conf, (H0, W0))
+    offset = (depth - np.asarray(z_init, np.float32)).astype(np.float32)
     return depth, np.clip(conf, 0.0, 1.0), offset
+
+
+def _resize_corner_aligned(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear resize with ``align_corners=True`` (the grid's first and last samples
+    sit on the first and last pixel centres), (H, W) float32."""
+    t = torch.from_numpy(np.ascontiguousarray(a, np.float32))[None, None]
+    out = torch.nn.functional.interpolate(t, size=shape, mode="bilinear", align_corners=True)
+    return out[0, 0].numpy()
 
 
 def finite_or_nan(x: float) -> float:

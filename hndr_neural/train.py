@@ -218,6 +218,30 @@ def resolve_device(name: str | None) -> torch.device:
     raise ConfigError(f"device: {name!r} is not one of auto, cpu, cuda")
 
 
+def sample_centres(gen: torch.Generator, num: int, shape: tuple[int, int], margin: float,
+                   region: str = "inside", jitter_px: float = 0.0,
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random query pixels of one step and the MLP-input jitter, float64 on the CPU.
+
+    ``region = "inside"``: ``u ~ m + U(0,1) (W-1-2m)``, i.e. ``[m, W-1-m]``;
+    ``"code"``: ``m + U(0,1) (W-2m)`` (the public code's ``get_random_coords``, up
+    to ``W - m``). Likewise ``v`` with ``H``.
+
+    Returns
+    -------
+    u, v : (num,) tensors
+    jitter : (2, num) tensor
+        ``N(0, jitter_px^2)`` for the MLP's ``(u, v)`` inputs.
+    """
+    H, W = shape
+    draws = torch.rand((2, num), generator=gen, dtype=torch.float64)
+    jitter = torch.randn((2, num), generator=gen, dtype=torch.float64) * jitter_px
+    span = 0.0 if region == "code" else 1.0
+    u = margin + draws[0] * max(W - span - 2 * margin, 0.0)
+    v = margin + draws[1] * max(H - span - 2 * margin, 0.0)
+    return u, v, jitter
+
+
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
                   win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
@@ -252,13 +276,8 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     H, W = data.shape
     M = t.num_samples
     m = cfg.patch_margin
-    draws = torch.rand((2, M), generator=gen, dtype=torch.float64)
-    jitter = torch.randn((2, M), generator=gen, dtype=torch.float64) * t.jitter_px
-    # "code": m + U(0,1) (W - 2m), the public code's get_random_coords.
-    span = 0.0 if t.sample_region == "code" else 1.0
-    u = (m + draws[0] * max(W - span - 2 * m, 0.0)).to(dev, dtype)
-    v = (m + draws[1] * max(H - span - 2 * m, 0.0)).to(dev, dtype)
-    jitter = jitter.to(dev, dtype)
+    u, v, jitter = sample_centres(gen, M, data.shape, m, t.sample_region, t.jitter_px)
+    u, v, jitter = u.to(dev, dtype), v.to(dev, dtype), jitter.to(dev, dtype)
     zero_pad = t.out_of_bounds == "zero"
     sampler = sample_patches_window_zero if zero_pad else sample_patches_window
 

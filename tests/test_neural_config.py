@@ -18,8 +18,9 @@ def test_paper_preset_has_the_papers_numbers():
     assert c.train.num_samples == 4096 and c.train.patch_size == 11
     assert c.train.alpha == 0.01 and c.train.lr_decay == 0.985 and c.train.epochs == 200
     assert c.train.min_depth == 0.05 and c.train.jitter_px == 0.05
-    assert c.train.lr in (1e-5, 5e-5)
-    assert c.confidence.median_size in (5, 11)
+    assert c.train.lr == 5e-5          # the code's (the text says 1e-5), documented
+    assert c.confidence.median_size == 5 and c.confidence.median_padding == "reflect"
+    assert load_config("official").confidence.median_size == 11
     assert c.patch_margin == 5.0
     assert load_config().to_dict() == c.to_dict()
 

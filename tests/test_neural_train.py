@@ -115,6 +115,19 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
     assert res.config["epochs_run"] == 6
 
 
+def test_mlp_lowers_ground_truth_error_below_z_avg(parallax_bundle):
+    """Exact poses, fixed seed, short schedule: the refined depth is closer to the
+    ground truth than Z_avg (measured 7.09 mm vs 8.00 mm mean absolute error; a
+    model that learns nothing gives the Z_avg error, ratio 1)."""
+    b = parallax_bundle
+    z0 = z_avg(b)
+    e0 = float(np.abs(z0 - b.gt_depth).mean())
+    res = refine_neural(b, RefineRequest(preset="quick", seed=0, progress=False,
+                                         overrides={**FAST, "epochs": 20}))
+    e1 = float(np.abs(res.depth - b.gt_depth).mean())
+    assert e1 < 0.92 * e0, (e1, e0)
+
+
 def test_resume_matches_uninterrupted_run(small_bundle, tmp_path):
     overrides = {**FAST, "epochs": 3, "num_samples": 512}
     req = RefineRequest(preset="quick", overrides=overrides, progress=False, seed=4,
@@ -194,8 +207,9 @@ def test_cli_refine_neural(small_bundle, tmp_path):
     with np.load(out) as f:
         assert f["depth"].shape == (48, 36) and str(f["method"]) == "neural"
         cfg = json.loads(str(f["config"]))
-    assert cfg["train"]["epochs"] == 1 and cfg["device"] == "cpu"
-    assert (tmp_path / "w" / CHECKPOINT_NAME).exists()
+    assert cfg["epochs_run"] == 1 and cfg["device"] == "cpu"
+    state = torch.load(tmp_path / "w" / CHECKPOINT_NAME, weights_only=True)
+    assert state["epoch"] == 1 and len(state["history"]) == 1
     assert any((tmp_path / "png").iterdir())
     # resume of a finished run retrains nothing and gives the same depth
     out2 = tmp_path / "out2.npz"
@@ -221,10 +235,18 @@ def test_paper_ablation_variants_run(small_bundle):
         preset="quick", overrides={**base, "alpha": 0.0, "lidar_init": "constant_1m"},
         progress=False))
     np.testing.assert_allclose(nolidar.extras["z_avg"], 1.0)
-    assert np.abs(nolidar.depth - 1.0).max() < 0.5
+    # One epoch moves the 1 m plane by at most relu(C) |dz| (C <= 0.02): measured 14 mm.
+    off = np.abs(nolidar.depth - 1.0)
+    assert 1e-4 < off.mean() and off.max() < 0.03
+    # Direct depth is not an offset: the untrained MLP's output is far from Z_avg
+    # (measured 83 mm mean), where offsets stay within ~7 mm.
+    assert np.abs(direct.depth - direct.extras["z_avg"]).mean() > 0.02
+    base_run = refine_neural(small_bundle, RefineRequest(preset="quick", overrides=base,
+                                                         progress=False))
+    assert np.abs(base_run.depth - base_run.extras["z_avg"]).max() < 0.02
     k5 = refine_neural(small_bundle, RefineRequest(
         preset="quick", overrides={**base, "patch_size": 5}, progress=False))
-    assert k5.config["train"]["patch_size"] == 5
+    assert np.abs(k5.depth - base_run.depth).max() > 1e-4   # the patch size took effect
     with pytest.raises(ConfigError, match="lidar_init"):
         load_config("quick", overrides={"lidar_init": "zero"})
 
@@ -274,19 +296,34 @@ def test_killed_cli_run_resumes_to_the_same_weights(small_bundle, tmp_path):
         assert torch.equal(a[key], b[key]), key
 
 
+@pytest.fixture(scope="module")
+def variant_bundle(tmp_path_factory):
+    path = tmp_path_factory.mktemp("nv") / "v.npz"
+    make_planes_bundle(path, num_frames=3, image_shape=(64, 48), depth_shape=(32, 24), seed=7)
+    b = load_bundle(path)
+    base = refine_neural(b, RefineRequest(
+        preset="quick", overrides={**FAST, "epochs": 2, "num_samples": 256}, progress=False))
+    return b, base
+
+
 @pytest.mark.parametrize("overrides", [
     {"offset_direction": "z"},
     {"rgb_source": "reference", "median_size": 11},
     {"downscale": 2, "patch_size": 5},
     {"init": "constant", "learnable": False},
+    {"preset": "official", "pool": 1},
+    {"refine_poses": True, "pose_warmup_epochs": 2},
 ])
-def test_config_variants_train_and_reconstruct(tmp_path, overrides):
-    path = tmp_path / "v.npz"
-    make_planes_bundle(path, num_frames=3, image_shape=(64, 48), depth_shape=(32, 24), seed=7)
-    b = load_bundle(path)
+def test_config_variants_train_and_reconstruct(variant_bundle, overrides):
+    b, base = variant_bundle
+    overrides = dict(overrides)
+    preset = overrides.pop("preset", "quick")
+    schedule = {"epochs": 2, "lr": 5e-4, "lr_decay": 0.95}   # quick's, for every preset
     res = refine_neural(b, RefineRequest(
-        preset="quick", overrides={**FAST, "epochs": 2, "num_samples": 256, **overrides},
+        preset=preset, overrides={**FAST, **schedule, "num_samples": 256, **overrides},
         progress=False))
     assert res.depth.shape == (64, 48) and np.isfinite(res.depth).all()
     assert 0 <= res.confidence.min() and res.confidence.max() <= 1
-    assert np.abs(res.depth - res.extras["z_avg"]).max() < 0.1
+    # Two epochs of offsets weighted by relu(C) <= 0.02: measured at most 15 mm.
+    assert np.abs(res.depth - res.extras["z_avg"]).max() < 0.03
+    assert np.abs(res.depth - base.depth).max() > 1e-4      # the variant took effect

@@ -11,6 +11,8 @@ configuration-free ``zavg`` baseline only takes part in the frame ablation.
 ``no-lidar``  Z = 1 m constant and alpha = 0 (expect failure in textureless regions)
 ``offsets``   depth offsets to the phone depth (paper) vs direct depth
 ``patch``     photometric patch size K in {1, 5, 11, 21}
+``presets``   the neural solver's ``official`` (public code), ``paper`` (text), ``quick``
+``poses``     stored poses vs learned pose corrections (``refine_poses``)
 ============  =====================================================================
 """
 
@@ -37,12 +39,15 @@ class Variant:
         Config overrides.
     x : float, optional
         Position on the plot's x axis (patch size); frame ablations plot runtime.
+    preset : str, optional
+        Method preset of this variant; ``None`` keeps the main comparison's.
     """
 
     label: str
     stride: int | None = None
     overrides: tuple = ()
     x: float | None = None
+    preset: str | None = None
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,21 @@ ABLATIONS: dict[str, Ablation] = {
             uses_config=True,
             expectation="Larger patches trade detail for robustness in weak texture.",
         ),
+        Ablation(
+            "presets", "Neural presets: public code vs paper text vs quick",
+            tuple(Variant(name, preset=name) for name in ("official", "paper", "quick")),
+            uses_config=True,
+            expectation="official = the public code element by element; paper = the text "
+                        "where they differ; quick = a short schedule (docs/neural-solver.md).",
+        ),
+        Ablation(
+            "poses", "Stored poses vs refined poses",
+            (Variant("stored poses"),
+             Variant("refined poses", overrides=(("refine_poses", True),))),
+            uses_config=True,
+            expectation="With tracking error, learned pose corrections should lower the "
+                        "ground-truth error; with exact poses they should change little.",
+        ),
     ]
 }
 
@@ -113,8 +133,9 @@ def variant_job(base: Job, ablation: Ablation, variant: Variant, num_frames: int
     if variant.stride is not None:
         frames = None if variant.stride == 1 else tuple(range(0, num_frames, variant.stride))
     overrides = tuple(sorted((dict(base.overrides) | dict(variant.overrides)).items()))
+    preset = variant.preset if variant.preset is not None else base.preset
     return replace(base, frames=frames, overrides=overrides, ablation=ablation.name,
-                   variant=variant.label)
+                   variant=variant.label, preset=preset)
 
 
 def run_ablation(harness: Harness, name: str, main_jobs: list[Job]) -> None:

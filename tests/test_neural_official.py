@@ -248,3 +248,18 @@ def test_refine_poses_writes_refined_relative_poses(bundle):
     off = refine_neural(bundle, RefineRequest(preset="quick", overrides={**FAST, "epochs": 1},
                                               progress=False))
     assert "T_qry_from_ref" not in off.extras
+
+
+def test_harness_ablations_offer_presets_and_pose_refinement():
+    from compare.ablations import ABLATIONS, parse_ablations, variant_job
+    from compare.harness import Job
+
+    assert parse_ablations(["presets,poses"]) == ["presets", "poses"]
+    base = Job("b.npz", "b", "neural", "hndr_neural.api:refine_neural", preset="quick")
+    jobs = [variant_job(base, ABLATIONS["presets"], v, 30) for v in ABLATIONS["presets"].variants]
+    assert [j.preset for j in jobs] == ["official", "paper", "quick"]
+    assert len({j.key("f") for j in jobs}) == 3           # distinct cache entries
+    refined = variant_job(base, ABLATIONS["poses"], ABLATIONS["poses"].variants[1], 30)
+    assert dict(refined.overrides) == {"refine_poses": True} and refined.preset == "quick"
+    for name in ("quick", "paper", "official"):          # every preset accepts the override
+        assert load_config(name, overrides=dict(refined.overrides)).train.refine_poses

@@ -130,7 +130,7 @@ def register(sub) -> None:
     p.add_argument("--frames", default=None,
                    help="query frames: 'all' (default), 'stride:K', 'A:B' or '1,2,3'")
     p.add_argument("--config", default=None, help="JSON file with method config fields")
-    p.add_argument("--preset", default=None, help="method preset (neural: paper|quick)")
+    p.add_argument("--preset", default=None, help="method preset (neural: paper|quick|official)")
     p.add_argument("--device", default=None, help="cpu or cuda (neural)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="resume from --work-dir checkpoint")

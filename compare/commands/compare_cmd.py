@@ -168,8 +168,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--force", action="store_true", help="re-run finished entries")
     p.add_argument("--ablate", action="append", default=[], metavar="NAME",
-                   help="frames, no-lidar, offsets, patch or all (repeatable, or comma-separated)")
-    p.add_argument("--preset", default=None, help="method preset: quick or paper")
+                   help="frames, no-lidar, offsets, patch, presets, poses or all "
+                        "(repeatable, or comma-separated)")
+    p.add_argument("--preset", default=None, help="method preset: quick, paper or official (neural)")
     p.add_argument("--frames", default=None,
                    help="query frames of the main comparison: all, stride:K, A:B, 1,2,3")
     p.add_argument("--seed", type=int, default=0)

@@ -67,7 +67,8 @@ def time_epoch_overhead(trainer) -> float:
     size = trainer.cfg.confidence.median_size
     with torch.no_grad():
         if size > 1:
-            trainer.model.confidence.copy_(median_filter(trainer.model.confidence, size))
+            trainer.model.confidence.copy_(median_filter(
+                trainer.model.confidence, size, padding=trainer.cfg.confidence.median_padding))
     _sync(trainer.device)
     return time.perf_counter() - t0
 
@@ -84,7 +85,7 @@ def time_reconstruction(trainer, bundle) -> float:
     return time.perf_counter() - t0
 
 
-def make_trainer(bundle_path, frames, overrides, device, threads):
+def make_trainer(bundle_path, frames, overrides, device, threads, preset: str = "paper"):
     import torch
 
     from hndr_classic.bundle import load_bundle
@@ -93,7 +94,7 @@ def make_trainer(bundle_path, frames, overrides, device, threads):
     from hndr_neural.train import Trainer, cpu_threads, resolve_device
 
     b = load_bundle(bundle_path)
-    cfg = load_config("paper", overrides=overrides)
+    cfg = load_config(preset, overrides=overrides)
     dev = resolve_device(device)
     if dev.type == "cpu":
         torch.set_num_threads(cpu_threads(threads))
@@ -104,16 +105,17 @@ def make_trainer(bundle_path, frames, overrides, device, threads):
 
 def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int = 0,
           bundle: str | None = None, full: bool = True, recon: bool = True,
-          lowres_epoch: bool = True, median_size: int | None = None) -> dict:
+          lowres_epoch: bool = True, median_size: int | None = None,
+          preset: str = "paper", overrides: dict | None = None) -> dict:
     """Run the benchmark and return its numbers (see the module docstring)."""
     import torch
 
     from hndr_neural.synthetic import make_planes_bundle
 
-    overrides = {"num_threads": threads}
+    overrides = {**(overrides or {}), "num_threads": threads}
     if median_size is not None:
         overrides["median_size"] = median_size
-    out: dict = {"frames": frames, "query_steps_per_epoch": frames - 1}
+    out: dict = {"preset": preset, "frames": frames, "query_steps_per_epoch": frames - 1}
     with tempfile.TemporaryDirectory(prefix="hndr_bench_neural_") as tmp:
         if lowres_epoch:
             path = bundle
@@ -121,7 +123,7 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
                 path = Path(tmp) / "b480.npz"
                 make_planes_bundle(path, num_frames=frames, image_shape=(480, 360),
                                    depth_shape=(256, 192), seed=0)
-            b, tr = make_trainer(path, frames, overrides, device, threads)
+            b, tr = make_trainer(path, frames, overrides, device, threads, preset)
             out["device"] = str(tr.device)
             out["torch_threads"] = torch.get_num_threads()
             out["lowres_shape"] = list(tr.data.shape)
@@ -138,7 +140,7 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
             path = Path(tmp) / "bfull.npz"
             make_planes_bundle(path, num_frames=3, image_shape=(1920, 1440),
                                depth_shape=(256, 192), seed=0)
-            b, tr = make_trainer(path, 3, overrides, device, threads)
+            b, tr = make_trainer(path, 3, overrides, device, threads, preset)
             out["device"] = str(tr.device)
             ts = time_steps(tr, steps, warmup=2)
             step = float(np.median(ts))
@@ -165,6 +167,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = auto)")
     p.add_argument("--bundle", default=None, help="a 480x360 bundle to time instead")
     p.add_argument("--median-size", type=int, default=None, help="confidence median size")
+    p.add_argument("--preset", default="paper", help="paper (default), official or quick")
+    p.add_argument("--refine-poses", action="store_true", help="with pose refinement")
     p.add_argument("--no-full", action="store_true", help="skip the full-resolution estimate")
     p.add_argument("--no-lowres", action="store_true", help="skip the 480x360 epoch")
     p.add_argument("--no-recon", action="store_true", help="skip full-size reconstruction")
@@ -176,7 +180,9 @@ def main(argv=None) -> int:
         raise HndrError(f"frames: need at least 2, got {args.frames}")
     res = bench(args.frames, args.steps, args.device, args.threads, args.bundle,
                 full=not args.no_full, recon=not args.no_recon,
-                lowres_epoch=not args.no_lowres, median_size=args.median_size)
+                lowres_epoch=not args.no_lowres, median_size=args.median_size,
+                preset=args.preset,
+                overrides={"refine_poses": True} if args.refine_poses else None)
     if args.json:
         print(json.dumps(res))
     else:

@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export MPLBACKEND := Agg
 
-.PHONY: setup demo test clean
+.PHONY: setup demo lint test clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,12 @@ setup: $(VENV)/.installed
 demo: setup
 	$(VENV)/bin/hndr demo --out out/demo
 
-test: setup
+# ruff (lint) and mypy (types) over the packages, then the test suite.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy hndr_classic hndr_neural compare
+
+test: lint
 	$(PY) -m pytest -q
 
 clean:

@@ -94,6 +94,7 @@ def reproject_depth_to_ref(bundle: Bundle, i: int, ref: int = 0):
     depth_ref : (M,) float64 array
         z of each point in the reference camera.
     """
+    assert bundle.depths is not None  # frame bundles only
     depth = bundle.depths[i]
     valid = np.isfinite(depth)
     pix = pixel_grid(depth.shape)[valid]
@@ -196,12 +197,14 @@ def z_avg_lowres(bundle: Bundle, frames=None, ref: int = 0) -> tuple[np.ndarray,
     """
     if not bundle.has_images:
         raise HndrError(f"{bundle.path.name}: pose-only bundle has no depth maps")
+    assert bundle.depth_shape is not None  # set whenever has_images
+    depth_shape = bundle.depth_shape
     idx = select_frames(bundle, frames, include_ref=True)
-    acc = np.zeros(bundle.depth_shape)
-    wgt = np.zeros(bundle.depth_shape)
+    acc = np.zeros(depth_shape)
+    wgt = np.zeros(depth_shape)
     for i in idx:
         pix, z = reproject_depth_to_ref(bundle, i, ref)
-        a, w = splat_bilinear(pix, z, bundle.depth_shape)
+        a, w = splat_bilinear(pix, z, depth_shape)
         acc += a
         wgt += w
     valid = wgt > 0.1
@@ -226,6 +229,7 @@ def z_avg(bundle: Bundle, frames=None, ref: int = 0) -> np.ndarray:
         Metres, camera z of the reference frame.
     """
     low, _ = z_avg_lowres(bundle, frames, ref)
+    assert bundle.image_shape is not None  # z_avg_lowres rejected pose-only bundles
     return upsample_depth(low, bundle.image_shape)
 
 
@@ -236,6 +240,7 @@ def single_frame_depth(bundle: Bundle, i: int = 0) -> np.ndarray:
     -------
     depth : (H, W) float32 array
     """
+    assert bundle.depths is not None and bundle.image_shape is not None  # frame bundles only
     d = bundle.depths[i]
     filled = fill_holes_nearest(d, np.isfinite(d))
     return upsample_depth(filled, bundle.image_shape)
@@ -254,6 +259,7 @@ def refine_zavg(bundle: Bundle, request: RefineRequest | None = None) -> DepthRe
         raise HndrError("frames: no query frame selected")
     frames = None if request.frames is None else sorted(set(request.frames) | {0})
     low, coverage = z_avg_lowres(bundle, frames)
+    assert bundle.image_shape is not None  # z_avg_lowres rejected pose-only bundles
     depth = upsample_depth(low, bundle.image_shape)
     conf = upsample_depth(coverage, bundle.image_shape)
     runtime = time.perf_counter() - t0

@@ -152,6 +152,8 @@ def photometric_error(
     qry = [i for i in select_frames(bundle, frames, include_ref=True) if i != ref]
     if not qry:
         raise HndrError("frames: no query frame selected")
+    # _check_depth matched depth.shape against image_shape: a frame bundle
+    assert bundle.image_shape is not None and bundle.K is not None
     ok = np.isfinite(depth) & (depth > 0)
     pix = pixel_grid(bundle.image_shape)
     points_ref = unproject(pix, np.where(ok, depth, np.nan), bundle.K[ref]).astype(np.float32)
@@ -171,13 +173,13 @@ def photometric_error(
         abs_sum += float(dv.sum(dtype=np.float64))
         sq_sum += float(np.square(dv, dtype=np.float64).sum())
         count += dv.size
-        if per_pixel:
+        if pp_sum is not None and pp_cnt is not None:  # per_pixel
             pp_sum += np.where(valid, diff.mean(axis=-1), 0.0)
             pp_cnt += valid
     if count == 0:
         raise HndrError("depth: no reference pixel projects into any query frame")
     pp = None
-    if per_pixel:
+    if pp_sum is not None and pp_cnt is not None:  # per_pixel
         with np.errstate(invalid="ignore", divide="ignore"):
             pp = np.where(pp_cnt > 0, pp_sum / pp_cnt, np.nan).astype(np.float32)
     return PhotometricError(abs_sum / count, sq_sum / count, count, qry, pp)

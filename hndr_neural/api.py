@@ -18,6 +18,7 @@ from hndr_neural.train import Trainer, refined_poses, resolve_device
 
 def bundle_fingerprint(bundle: Bundle, frames: list[int], cfg: NeuralConfig) -> dict:
     """What a checkpoint must match to be resumed on this bundle."""
+    assert bundle.image_shape is not None and bundle.K is not None  # a frame bundle
     return {
         "bundle": bundle.path.name,
         "num_frames": int(bundle.num_frames),
@@ -79,6 +80,7 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     trainer, frames = prepare_trainer(bundle, request, cfg)
     history = trainer.train()
     if cfg.train.lidar_init == "constant_1m":   # no-LiDAR ablation: Z = 1 m
+        assert bundle.image_shape is not None  # the trainer was built from its frames
         z0 = np.ones(bundle.image_shape, np.float32)
     else:
         z0 = z_avg(bundle, sorted(set(frames) | {0}))

@@ -47,6 +47,7 @@ def time_steps(trainer, steps: int, warmup: int = 2) -> list[float]:
         t0 = time.perf_counter()
         res = training_step(trainer.model, trainer.data, 1 + k % nq, trainer.cfg, gen,
                             trainer.weights, trainer.win_offsets)
+        assert res is not None  # the synthetic benchmark bundles always have valid pixels
         trainer.optimizer.zero_grad(set_to_none=True)
         res.loss.backward()
         trainer.optimizer.step()
@@ -118,7 +119,7 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
     out: dict = {"preset": preset, "frames": frames, "query_steps_per_epoch": frames - 1}
     with tempfile.TemporaryDirectory(prefix="hndr_bench_neural_") as tmp:
         if lowres_epoch:
-            path = bundle
+            path: str | Path | None = bundle
             if path is None:
                 path = Path(tmp) / "b480.npz"
                 make_planes_bundle(path, num_frames=frames, image_shape=(480, 360),

@@ -573,12 +573,13 @@ def load_config(preset: str | None = None, config_path: str | Path | None = None
     ------
     ConfigError
     """
-    file_values = None
+    file_values: dict | None = None
     if config_path is not None:
         path = Path(config_path)
-        file_values = read_json(path, "config file")
-        if not isinstance(file_values, dict):
+        raw = read_json(path, "config file")
+        if not isinstance(raw, dict):
             raise ConfigError(f"{path}: expected a JSON object of config fields")
+        file_values = raw
         if preset is None and "preset" in file_values:
             preset = file_values["preset"]
     name = preset or "paper"

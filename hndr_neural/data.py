@@ -84,14 +84,18 @@ def build_frame_data(bundle: Bundle, query_frames: list[int], downscale: int = 1
     FrameData
     """
     ids = [ref] + [i for i in query_frames if i != ref]
+    # a frame bundle: these are set whenever has_images
+    assert bundle.image_shape is not None and bundle.depth_shape is not None
+    assert bundle.depths is not None and bundle.K is not None
     H0, W0 = bundle.image_shape
+    dh, dw = bundle.depth_shape
     H, W = working_shape((H0, W0), downscale)
     scale = H / H0
     n = len(ids)
     images = torch.empty((n, H * W, 3), dtype=torch.uint8)
-    depths = torch.empty((n, bundle.depth_shape[0] * bundle.depth_shape[1]), dtype=torch.float32)
+    depths = torch.empty((n, dh * dw), dtype=torch.float32)
     Ks, T_rq, T_qr = [], [], []
-    image_ref = None
+    image_ref: np.ndarray | None = None
     for row, i in enumerate(ids):
         img = bundle.image(i)
         if (H, W) != (H0, W0):
@@ -107,9 +111,10 @@ def build_frame_data(bundle: Bundle, query_frames: list[int], downscale: int = 1
         T = bundle.T_qry_from_ref(i, ref)
         T_qr.append(T)
         T_rq.append(invert_rigid(T))
+    assert image_ref is not None  # row 0 (the reference) always runs
     return FrameData(
         shape=(H, W),
-        depth_shape=tuple(bundle.depth_shape),
+        depth_shape=(dh, dw),
         images=images.to(device),
         depths=depths.to(device),
         K=as_tensor64(np.stack(Ks), device, dtype),

@@ -81,6 +81,7 @@ def main(argv=None) -> int:
                                    tc.weights, tc.win_offsets)
                 lg = training_step(tr.model, tr.data, 1, tr.cfg, epoch_generator(0, 5),
                                    tr.weights, tr.win_offsets)
+                assert lc is not None and lg is not None  # the synthetic bundle has valid pixels
                 out["cpu_loss"] = float(lc.loss.detach())
                 out["cuda_loss"] = float(lg.loss.detach())
                 out["cpu_cuda_rel_diff"] = abs(out["cpu_loss"] - out["cuda_loss"]) / max(

@@ -128,6 +128,7 @@ class OffsetMLP(nn.Module):
         x = positional_encoding(points, self.cfg.num_freqs, self.cfg.include_input,
                                 self.cfg.pe_pi, band_weights)
         if self.cfg.use_rgb:
+            assert rgb is not None, "model.use_rgb: forward needs rgb"
             x = torch.cat([x, rgb], dim=-1)
         return self.net(x)[..., 0]
 

@@ -72,6 +72,9 @@ class DepthModel(nn.Module):
         required with ``train.refine_poses``.
     """
 
+    conf_kernel: torch.Tensor  # buffers, registered in __init__
+    pose_sigmas: torch.Tensor
+
     def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray,
                  pose_sigmas: np.ndarray | None = None):
         super().__init__()
@@ -96,7 +99,8 @@ class DepthModel(nn.Module):
 
     @property
     def conf_shape(self) -> tuple[int, int]:
-        return tuple(self.confidence.shape)
+        h, w = self.confidence.shape
+        return h, w
 
     def confidence_at(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """``relu`` of ``C`` sampled at working-size pixels, (M,).
@@ -484,6 +488,7 @@ class Trainer:
 
     def _try_resume(self) -> None:
         path = self.checkpoint_path
+        assert path is not None  # __init__ refuses resume without a work_dir
         if not path.exists():
             warnings.warn(f"resume: no checkpoint in {self.work_dir}; starting from scratch", stacklevel=2)
             return
@@ -534,7 +539,7 @@ class Trainer:
                  else torch.arange(nq)) + 1
         lr = self.optimizer.param_groups[0]["lr"]
         zero = torch.zeros((), dtype=self.data.K.dtype, device=self.device)
-        sums = {"photometric": zero.clone(), "lidar": zero.clone(), "steps": 0}
+        photo_sum, lidar_sum, steps = zero.clone(), zero.clone(), 0
         self.model.train()
         bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
@@ -545,26 +550,26 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             res.loss.backward()
             self.optimizer.step()
-            sums["photometric"] += res.photometric
-            sums["lidar"] += res.lidar
-            sums["steps"] += 1
+            photo_sum += res.photometric
+            lidar_sum += res.lidar
+            steps += 1
         if cfg.confidence.median_size > 1 and cfg.confidence.learnable:
             with torch.no_grad():
                 self.model.confidence.copy_(
                     median_filter(self.model.confidence, cfg.confidence.median_size,
                                   padding=cfg.confidence.median_padding))
         self.scheduler.step()
-        n = max(sums["steps"], 1)
-        sums["photometric"] = float(sums["photometric"])
-        sums["lidar"] = float(sums["lidar"])
+        n = max(steps, 1)
+        photometric = float(photo_sum)
+        lidar = float(lidar_sum)
         self.epoch += 1
         row = {
             "epoch": self.epoch,
-            "photometric": sums["photometric"] / n,
-            "lidar": sums["lidar"] / n,
-            "total": (sums["photometric"] + cfg.train.alpha * sums["lidar"]) / n,
+            "photometric": photometric / n,
+            "lidar": lidar / n,
+            "total": (photometric + cfg.train.alpha * lidar) / n,
             "lr": lr,
-            "steps": sums["steps"],
+            "steps": steps,
             "seconds": time.perf_counter() - t0,
         }
         self.history.append(row)

@@ -188,7 +188,10 @@ def test_fast_solver_reaches_the_ipopt_optimum(bundle):
 
 # ------------------------------------------------------------ end to end
 def test_recovers_relief_better_than_zavg(bundle):
-    res = refine_classic(bundle, RefineRequest(progress=False))
+    # the toy bundle's stored poses are exact: this is the trusted-poses path (the
+    # refined-poses path on bundles with tracking error: tests/test_explicit_poses.py)
+    res = refine_classic(bundle, RefineRequest(progress=False,
+                                               overrides={"refine_poses": False}))
     assert res.method == "classic" and res.depth.shape == bundle.image_shape
     assert np.isfinite(res.depth).all()
     assert 0 <= res.confidence.min() and res.confidence.max() <= 1

@@ -179,6 +179,7 @@ def _cmd_refine(args) -> int:
         run_export(input_from_result(result), bundle, args.export, export_options,
                    quiet=args.quiet)
     if args.save_png:
+        assert bundle.K is not None  # refine needs a bundle with images
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],
                         prefix=f"{result.method}_")
     print(f"{result.method}: wrote {args.out} ({result.runtime_s:.2f} s)", file=sys.stderr)

@@ -5,6 +5,7 @@ disparity curve and plane-rectified anaglyphs)."""
 from __future__ import annotations
 
 import json
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,7 @@ def _cmd_shake(args) -> int:
             stats.append(shake_stats(b, name=str(path)))
     out = Path(args.out)
     plots = plot_shake(stats, out, args.depth_m)
-    summary = {
+    summary: dict[str, Any] = {
         "inputs": [s.summary(args.depth_m) for s in stats],
         "aggregate": aggregate_summary(stats, args.depth_m),
         "plots": [p.name for p in plots],
@@ -199,6 +200,7 @@ def _cmd_parallax(args) -> int:
         if bundle.K is None:
             raise HndrError(f"{args.bundle}: pose-only bundle; parallax needs a frame bundle")
         K = bundle.K[0]
+        assert bundle.image_shape is not None  # set with K on frame bundles
         source = f"{args.bundle} (frame 0, {bundle.image_shape[0]}x{bundle.image_shape[1]})"
     else:
         K = portrait_intrinsics(IPHONE12PRO_K_LANDSCAPE, FULL_IMAGE_SHAPE[1])

@@ -112,7 +112,8 @@ class Reduce:
         return (self.func, self.args) if self.state is None else (self.func, self.args, self.state)
 
 
-_RECON = getattr(np, "_core", None) and np._core.multiarray._reconstruct
+_NP_CORE = getattr(np, "_core", None)
+_RECON = _NP_CORE and _NP_CORE.multiarray._reconstruct
 
 
 def crafted_array(shape, dtype, data):
@@ -422,6 +423,7 @@ def run_case(case: Case, code: Path | None, tmp: Path) -> tuple[str, str]:
     proc = subprocess.Popen(cmd, cwd=tmp, env=_env(code), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=_limit)
     if case.signal_after:
+        assert case.watch is not None  # signal cases always name the file to watch
         while time.time() - t0 < 120 and proc.poll() is None and not (
                 case.watch.exists() and any(case.watch.iterdir())):
             time.sleep(0.05)
@@ -448,6 +450,7 @@ def run_case(case: Case, code: Path | None, tmp: Path) -> tuple[str, str]:
         if stray:
             return "wrong", f"wrote outside --out: {stray[0].name}"
     if case.expect == "signal":
+        assert case.watch is not None  # signal cases always name the file to watch
         left = list(case.watch.iterdir()) if case.watch.exists() else []
         if left:
             return "wrong", f"left {left[0].name}"

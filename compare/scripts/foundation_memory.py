@@ -68,10 +68,14 @@ def _frames(n: int, seed: int = 0):
         yield Frame(img, depth, np.full(depth.shape, 2, np.uint8), info)
 
 
-def measure(cmd: list[str]) -> tuple[int, float, float, str]:
-    """Run ``cmd``; return (exit code, wall s, peak RSS MB of that child, stderr tail)."""
+def measure(cmd: list[str]) -> tuple[int, float, float, list[str]]:
+    """Run ``cmd``; return (exit code, wall s, peak RSS MB of that child, stderr tail).
+
+    The tail is a one-item list: stderr's last line (``""`` when empty).
+    """
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert p.stderr is not None  # stderr=PIPE
     err = p.stderr.read().decode(errors="replace")
     _, status, ru = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
@@ -109,9 +113,9 @@ def main(argv=None) -> int:
         ok &= rc == 0 and under != "NO"
         rss_s = "-" if np.isnan(rss) else f"{rss:.0f}"
         print(f"{name:<32} {rc:>3} {wall:>8.2f} {rss_s:>12}  {under:>8}")
-    for name, rc, _, _, tail in rows:
+    for name, rc, _, _, last in rows:
         if rc:
-            print(f"{name}: {tail}")
+            print(f"{name}: {last}")
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     return 0 if ok else 1

@@ -71,7 +71,7 @@ class NpzReader:
         If the file does not exist, is not a zip archive, or is truncated.
     """
 
-    def __init__(self, path):
+    def __init__(self, path) -> None:
         self.path = Path(path)
         name = fmt_path(self.path)
         try:

@@ -139,7 +139,7 @@ class _ArrayBuilder:
     """An array being unpickled: ``_reconstruct(ndarray, (0,), b'b')`` then BUILD
     with ``(version, shape, dtype, is_fortran, data)``."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.array: np.ndarray | None = None
         self.items: list | None = None  # object arrays: items still to be walked
         self.shape: tuple[int, ...] = ()

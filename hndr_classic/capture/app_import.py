@@ -567,7 +567,9 @@ def _frames(raw: RawBundle, t0: float, keep: dict) -> Iterator[Frame]:
                 # Keep a small copy for the preview; the full frame is dropped.
                 keep[i] = (img[::4, ::4].copy(), depth.copy(), conf.copy())
         info["timestamp"] = float(info["timestamp"] - t0)
-        yield Frame(image=img, depth=depth, conf=conf, info=info)
+        # pose-only: write_bundle(info_only=True) never reads the None arrays
+        # (writer.Frame types them as required arrays; the real fix is Optional fields there)
+        yield Frame(image=img, depth=depth, conf=conf, info=info)  # type: ignore[arg-type]
 
 
 def save_preview(path, first, last, names=("first frame", "last frame")) -> Path:

@@ -19,8 +19,10 @@ Pipeline (docs/explicit-solver.md), one named stage each:
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
+from typing import Any
 from dataclasses import dataclass, field
 
 import cv2
@@ -127,6 +129,10 @@ def _resize_depth(z: np.ndarray, shape) -> np.ndarray:
                       interpolation=interp).astype(np.float64)
 
 
+def _cache_image(cache: FrameCache, index: int, level: int) -> np.ndarray:
+    return cache.get(index, level)
+
+
 def _level_problem(cfg: ClassicConfig, cache, poses, lv: int, s, z_lidar, qry,
                    patch_size: int | None = None) -> LevelProblem:
     """The :class:`LevelProblem` of pyramid level ``lv`` (shape ``s``), its frames
@@ -137,7 +143,7 @@ def _level_problem(cfg: ClassicConfig, cache, poses, lv: int, s, z_lidar, qry,
     mask[b:-b, b:-b] = True
     return LevelProblem(
         I_ref=cache.get(0, lv), z_lidar=z_lidar, frames=poses.geometries(qry, lv),
-        get_image=(lambda i, lv=lv: cache.get(i, lv)),
+        get_image=functools.partial(_cache_image, cache, level=lv),
         patch_size=cfg.patch_size if patch_size is None else patch_size,
         patch_sigma=cfg.patch_sigma if patch_size is None else None, area=area,
         photo_mask=mask, robust=cfg.robust, robust_scale=cfg.robust_scale,
@@ -167,7 +173,7 @@ class _Run:
     zlow: np.ndarray
     cache: FrameCache
     poses: pose_step.PoseSet
-    bar: object
+    bar: Any
     timings: dict = field(default_factory=dict)
     pose_log: list = field(default_factory=list)
 
@@ -261,6 +267,7 @@ def _load(bundle: Bundle, plan: _Plan, request: RefineRequest) -> _Run:
     bar.update(len(plan.qry))
     t_load = time.perf_counter() - t0
     shape = bundle.image_shape
+    assert bundle.K is not None  # a bundle with images has intrinsics
     K_ref = [level_intrinsics(bundle.K[0], shape, s) for s in plan.shapes]
     K_qry = {i: [level_intrinsics(bundle.K[i], shape, s) for s in plan.shapes]
              for i in plan.qry}

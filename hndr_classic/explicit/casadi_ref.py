@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -100,11 +101,11 @@ def objective_expr(problem: LevelProblem, st: LevelState, wts: LevelWeights, cam
     pix = ca.DM(np.stack([uu, vv]).astype(float))
     ref_pad = np.pad(problem.I_ref.astype(np.float64), r, mode="symmetric")
     reproj = reproject_function().map(m)
-    F = 0
-    s2 = problem.s2
+    F: Any = 0  # casadi expression once a frame is added
+    s2 = problem.scale2
     for fg, (K_ref, T, K_qry) in zip(problem.frames, cams):
         interp = image_interpolant(problem.get_image(fg.index)).map(m)
-        P = 0
+        P: Any = 0
         for dv in range(-r, r + 1):
             for du in range(-r, r + 1):
                 # every patch pixel reprojected at the centre's depth
@@ -113,6 +114,7 @@ def objective_expr(problem: LevelProblem, st: LevelState, wts: LevelWeights, cam
                 refv = ref_pad[r + dv + vv, r + du + uu]
                 s = interp(ca.vertcat(pq[1, :], pq[0, :]))
                 P = P + wpatch[dv + r, du + r] * (s - refv.reshape(1, -1)) ** 2
+        rho: Any
         if problem.robust == "cauchy":
             rho = s2 * ca.log1p(P / s2)
         elif problem.robust == "huber":
@@ -129,6 +131,7 @@ def objective_expr(problem: LevelProblem, st: LevelState, wts: LevelWeights, cam
     if st.c0 is not None and wts.update_c:
         E = E + a * wts.beta * ca.sumsqr(c - st.c0.ravel())
     D = ca.reshape(dz, W, H).T  # (H, W), row-major unknowns
+    assert wts.wx is not None and wts.wy is not None  # set by the level solver
     E = E + wts.lam * (ca.sum1(ca.sum2(ca.DM(wts.wx) * (D[:, 1:] - D[:, :-1]) ** 2))
                        + ca.sum1(ca.sum2(ca.DM(wts.wy) * (D[1:, :] - D[:-1, :]) ** 2)))
     return E, n
@@ -154,8 +157,9 @@ def solve_reference(problem: LevelProblem, st: LevelState, wts: LevelWeights, ca
     """
     H, W = problem.shape
     n = H * W
-    photo = np.flatnonzero(problem.photo_mask.ravel())
+    photo = np.flatnonzero(problem.mask.ravel())
     dz = ca.MX.sym("dz", n)
+    c: ca.MX | ca.DM
     if wts.update_c:
         c = ca.MX.sym("c", n)
         x = ca.vertcat(dz, c)
@@ -172,7 +176,7 @@ def solve_reference(problem: LevelProblem, st: LevelState, wts: LevelWeights, ca
     # scale the objective to O(1) for IPOPT's tolerances
     scale = 1.0 / max(float(ca.Function("E0", [x], [E])(x0)), 1e-30)
     nlp = {"x": x, "f": E * scale}
-    opts = {"ipopt.print_level": print_level, "print_time": False,
+    opts: dict[str, Any] = {"ipopt.print_level": print_level, "print_time": False,
             "ipopt.max_iter": max_iter, "ipopt.tol": tol,
             "ipopt.hessian_approximation": "limited-memory",
             "ipopt.sb": "yes"}
@@ -190,7 +194,7 @@ def exact_objective(problem: LevelProblem, st: LevelState, wts: LevelWeights, ca
     """The exact level objective of a state, evaluated through the same casadi graph."""
     H, W = problem.shape
     n = H * W
-    photo = np.flatnonzero(problem.photo_mask.ravel())
+    photo = np.flatnonzero(problem.mask.ravel())
     dz = ca.MX.sym("dz", n)
     c = ca.MX.sym("c", n)
     E, _ = objective_expr(problem, st, wts, cams, dz, c, photo)

@@ -420,6 +420,8 @@ def load_config(path=None, overrides: dict | None = None) -> ClassicConfig:
     if path is not None:
         p = Path(path)
         values = read_json(p, "config file")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{p.name}: expected a JSON object of config fields")
         cfg = apply_fields(cfg, values, str(p.name))
     if overrides:
         cfg = apply_fields(cfg, dict(overrides), "overrides")

@@ -236,6 +236,19 @@ class LevelProblem:
     def shape(self):
         return self.I_ref.shape
 
+    @property
+    def mask(self) -> np.ndarray:
+        """``photo_mask`` (always set by ``__post_init__``)."""
+        assert self.photo_mask is not None
+        return self.photo_mask
+
+    @property
+    def scale2(self) -> float:
+        """The robust scale ``s2``; :meth:`calibrate_scale` must have run."""
+        if self.s2 is None:
+            raise RuntimeError("LevelProblem.s2 is not calibrated (call calibrate_scale)")
+        return self.s2
+
     def _G(self, x):
         return gaussian_filter_image(x, self.patch_size, self.patch_sigma)
 
@@ -294,7 +307,7 @@ class LevelProblem:
         Hs = np.zeros(shape)
         raw = np.zeros(shape)
         dmax = np.zeros(shape, np.float32)
-        pm = self.photo_mask.astype(np.float32)
+        pm = self.mask.astype(np.float32)
         for fg in frames:
             e, j, mf, dn = self.frame_residuals(fg, z)
             A = self._G(j * j)
@@ -302,8 +315,8 @@ class LevelProblem:
             C = self._G(e * e)
             full = (self._G(mf) > 0.999).astype(np.float32) * pm
             np.maximum(dmax, dn * full, out=dmax)
-            w = robust_weight(C, self.s2, self.robust) * full
-            F += robust_rho(C, self.s2, self.robust) * full
+            w = robust_weight(C, self.scale2, self.robust) * full
+            F += robust_rho(C, self.scale2, self.robust) * full
             g += w * B
             Hs += w * A
             raw += C * full
@@ -341,7 +354,7 @@ class LevelProblem:
         z = np.asarray(z, np.float32)
         frames = self.frames if frames is None else frames
         F = np.zeros(self.shape)
-        pm = self.photo_mask.astype(np.float32)
+        pm = self.mask.astype(np.float32)
         for fg in frames:
             img = self.get_image(fg.index)
             Hq, Wq = img.shape
@@ -352,7 +365,7 @@ class LevelProblem:
             e = (Wimg - self.I_ref) * mf
             C = self._G(e * e)
             full = (self._G(mf) > 0.999).astype(np.float32) * pm
-            F += robust_rho(C, self.s2, self.robust) * full
+            F += robust_rho(C, self.scale2, self.robust) * full
         return F / max(len(frames), 1)
 
 

@@ -300,10 +300,10 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     C = problem._G(e * e)
-    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.photo_mask.astype(np.float32)
-    w = robust_weight(C, problem.s2, problem.robust).astype(np.float32) * full
+    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
+    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
     W = problem._G(w) * mf
-    energy = float(np.sum(robust_rho(C, problem.s2, problem.robust) * full, dtype=np.float64))
+    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
     N = np.empty((6, 6))
     b = np.empty(6)
     WJ = [W * Jk for Jk in J]
@@ -386,7 +386,7 @@ def refine_frame_pose(problem: LevelProblem, poses: PoseSet, index: int, level: 
 
 def residual_variance(problem: LevelProblem) -> float:
     """Photometric residual variance of a level (median patch energy, from the data)."""
-    return max(problem.s2 / problem.robust_scale, 1e-12)
+    return max(problem.scale2 / problem.robust_scale, 1e-12)
 
 
 def lidar_scale(z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray) -> float:

@@ -267,6 +267,7 @@ def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterat
     log = log or LevelLog(level, problem.shape)
     if wts.wx is None:
         raise ValueError("LevelWeights.wx/wy must be set")
+    assert wts.wy is not None
     L = laplacian(wts.wx, wts.wy)
     mu = wts.lm_damping
 
@@ -365,8 +366,8 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     hyp = [(lo + (hi - lo) * (k / (n - 1))).astype(np.float32) for k in range(n)]
     hyp.append(z_lidar.astype(np.float32))  # the LiDAR depth itself, last
     costs = np.zeros((n + 1,) + z_lidar.shape, np.float32)
-    pm = problem.photo_mask.astype(np.float32)
-    s2 = problem.s2
+    pm = problem.mask.astype(np.float32)
+    s2 = problem.scale2
     for fg in frames:
         # one frame at a time (streamed), every hypothesis against it
         img = problem.get_image(fg.index)

@@ -24,8 +24,8 @@ def _remap(img: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int) ->
     width = 1024
     rows = max(1, -(-n // width))
     pad = rows * width - n
-    xm = np.asarray(x, dtype=np.float32).reshape(-1)
-    ym = np.asarray(y, dtype=np.float32).reshape(-1)
+    xm: np.ndarray = np.asarray(x, dtype=np.float32).reshape(-1)
+    ym: np.ndarray = np.asarray(y, dtype=np.float32).reshape(-1)
     if pad:
         xm, ym = np.pad(xm, (0, pad)), np.pad(ym, (0, pad))
     xm, ym = xm.reshape(rows, width), ym.reshape(rows, width)

@@ -146,7 +146,15 @@ def plane_depth(rays: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.n
     return (normal @ point) / (rays @ normal)
 
 
-def build_relief(scale: int) -> HeightFieldScene:
+class ReliefScene(HeightFieldScene):
+    """The ``relief`` height field, with its ground truth relief kept for tests and plots."""
+
+    relief_height: np.ndarray
+    textureless: np.ndarray
+    plane: tuple[np.ndarray, np.ndarray]
+
+
+def build_relief(scale: int) -> ReliefScene:
     """The ``relief`` scene: a tilted textured plane with carved and raised relief."""
     K_s, shape = scene_camera()
     rays = scene_rays(K_s, shape)
@@ -161,7 +169,7 @@ def build_relief(scale: int) -> HeightFieldScene:
     albedo[textureless] = (150.0, 140.0, 120.0)
     shading[textureless] = 1.0
     radiance = prefilter(to_radiance(albedo, shading), scale)
-    scene = HeightFieldScene(
+    scene = ReliefScene(
         "relief",
         "tilted textured plane at 0.33-0.44 m with a carved horse (5 mm), carved text "
         "(2 mm), raised steps (1-8 mm), bumps and dimples (2-12 mm) and a textureless "

@@ -58,10 +58,11 @@ def test_two_workers_survive_a_killed_worker(bundle, tmp_path, fakes, capsys):
     k = main_record(data, "tiny", "killer")
     assert k["status"] == "failed" and k["attempts"] == 2
     assert "worker died twice" in k["error"] and "KilledWorker" in k["error"]
-    # Per-job logs in the output folder: one section per attempt.
+    # Per-job logs in the output folder: one section per attempt (dask may also
+    # recompute a finished job whose result died with its worker before it was fetched).
     for rec, attempts in ((z, 1), (once, 2), (k, 2)):
         log = (out / rec["log_path"]).read_text()
-        assert log.count("=== ") == attempts, log
+        assert log.count("=== ") >= attempts and f"tiny / {rec['method']}" in log, log
     assert "failed" in (out / "table.md").read_text()
 
 

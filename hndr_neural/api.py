@@ -69,7 +69,7 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     DepthResult
         ``depth`` (H, W) metres, ``confidence`` = normalised ``relu(C)``,
         ``method="neural"``; ``extras`` holds the offset map, ``z_avg`` and, with
-        ``train.refine_poses``, ``"T_qry_from_ref"``: (num_frames, 4, 4) float64,
+        ``train.refine_poses``, ``DepthResult.T_qry_from_ref``: (num_frames, 4, 4) float64,
         OpenCV axes, every bundle frame's relative pose to the reference as used
         (the learned ``exp(xi) @ T`` for the trained frames, the stored pose for
         frames not trained on, identity at the reference).
@@ -97,11 +97,13 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
         "final_lidar_loss": last.get("lidar"),
     })
     extras = {"offset": offset, "z_avg": z0}
+    T_out = None
     if cfg.train.refine_poses:
         ref = trainer.data.frame_ids[0]
         T_all = np.stack([bundle.T_qry_from_ref(i, ref) for i in range(bundle.num_frames)])
         learned = refined_poses(trainer.model, trainer.data)
         for row, i in enumerate(trainer.data.frame_ids):
             T_all[i] = learned[row]
-        extras["T_qry_from_ref"] = T_all.astype(np.float64)
-    return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras)
+        T_out = T_all.astype(np.float64)
+    return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras,
+                       T_qry_from_ref=T_out)

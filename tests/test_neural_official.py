@@ -235,7 +235,7 @@ def test_coarse_to_fine_band_weights():
 def test_refine_poses_writes_refined_relative_poses(bundle):
     res = refine_neural(bundle, RefineRequest(
         preset="quick", overrides={**FAST, "epochs": 2, "refine_poses": True}, progress=False))
-    T = res.extras["T_qry_from_ref"]
+    T = res.T_qry_from_ref
     assert T.dtype == np.float64 and T.shape == (bundle.num_frames, 4, 4)
     np.testing.assert_array_equal(T[0], np.eye(4))
     stored = np.stack([bundle.T_qry_from_ref(i) for i in range(bundle.num_frames)])
@@ -247,7 +247,7 @@ def test_refine_poses_writes_refined_relative_poses(bundle):
                                np.broadcast_to(np.eye(3), (bundle.num_frames, 3, 3)), atol=1e-9)
     off = refine_neural(bundle, RefineRequest(preset="quick", overrides={**FAST, "epochs": 1},
                                               progress=False))
-    assert "T_qry_from_ref" not in off.extras
+    assert off.T_qry_from_ref is None  # hndr refine then writes the stored poses
 
 
 def test_harness_ablations_offer_presets_and_pose_refinement():

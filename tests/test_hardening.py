@@ -234,8 +234,9 @@ def _img_header(shape, descr="|u1"):
 
 @pytest.mark.parametrize("shape,match", [
     ((24, -18, 3), "negative"),
-    ((2**32, 2**32, 3), "truncated or inconsistent"),  # np.prod wraps to 0 here
-    ((2**62, 4, 1), "truncated or inconsistent"),
+    ((2**32, 2**32, 3), "implausible size"),  # np.prod wraps to 0 here
+    ((2**62, 4, 1), "implausible size"),
+    ((0, 2**64, 3), "implausible size"),  # zero bytes, but numpy's reshape would raise
     ((200000, 200000, 3), "truncated or inconsistent"),
 ])
 def test_npy_header_shapes_checked_before_allocating(tmp_path, shape, match):

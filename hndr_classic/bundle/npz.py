@@ -186,6 +186,10 @@ class NpzReader:
             raise BundleError(f"{key}: .npy shape {shape!r} is not a short tuple")
         if not all(type(s) is int for s in shape) or any(s < 0 for s in shape):
             raise BundleError(f"{key}: .npy shape {shape!r} has negative or non-integer sizes")
+        if any(s > MAX_MEMBER_BYTES for s in shape):
+            # no member holds more elements than bytes; also keeps a (0, 2**64) shape
+            # (zero bytes, so it passes the size check) away from numpy's reshape
+            raise BundleError(f"{key}: .npy shape {shape!r} has an implausible size")
         dtype = np.dtype(dtype)
         if dtype.names is not None or dtype.subdtype is not None or dtype.kind not in "biufcSUO":
             raise BundleError(f"{key}: unsupported dtype {dtype} (structured or not numeric)")

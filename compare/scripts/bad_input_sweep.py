@@ -294,11 +294,13 @@ def build_cases(d: Path) -> list[Case]:
                       ["refine", far, "--out", d / "far_o.npz", "--quiet"], "ok", warn="masked"))
 
     # ------------------------------------------------------- data safety
-    cases.append(Case("refine --out = input", ["refine", good, "--out", good, "--quiet"],
-                      keep=[good]))
-    (d / "link.npz").symlink_to(good)
+    # on their own copies: a run that destroys its input must not spoil later cases
+    victim, victim2 = (write_zip(d / f"victim{k}.npz", members(seed=1)) for k in (1, 2))
+    cases.append(Case("refine --out = input", ["refine", victim, "--out", victim, "--quiet"],
+                      keep=[victim]))
+    (d / "link.npz").symlink_to(victim2)
     cases.append(Case("refine --out = symlink to input",
-                      ["refine", good, "--out", d / "link.npz", "--quiet"], keep=[good]))
+                      ["refine", victim2, "--out", d / "link.npz", "--quiet"], keep=[victim2]))
     root = d / "ROOT-poses"
     (root / "sub").mkdir(parents=True)
     raw_recording(root, pose_only=True)

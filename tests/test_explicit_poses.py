@@ -96,11 +96,14 @@ def test_scale_gauge_combines_lidar_and_path():
     z = 1.02 * z_l
     z[0, 0] = 10.0  # an outlier does not move a weighted median
     assert P.lidar_scale(z, z_l, np.ones_like(z)) == pytest.approx(1.02)
-    # textureless pixels (weight 0) do not vote
+    # textureless pixels (weight 0) do not vote, and a pixel whose depth is only
+    # partly photometric (weight w) shows only the fraction w of the scale error
     w = np.ones_like(z)
     w[:10] = 0
+    w[10:15] = 0.6
     z2 = z.copy()
     z2[:10] = z_l[:10]
+    z2[10:15] = z_l[10:15] * (1 + 0.6 * 0.02)
     assert P.lidar_scale(z2, z_l, w) == pytest.approx(1.02)
     g = P.combined_scale(1.02, 1.0, 0.01, 0.03)
     assert np.log(g) == pytest.approx(0.9 * np.log(1.02), rel=1e-9)

@@ -176,6 +176,20 @@ class _Run:
     bar: Any
     timings: dict = field(default_factory=dict)
     pose_log: list = field(default_factory=list)
+    z_search: np.ndarray | None = None
+    search_lv: int | None = None
+    search_accepted: np.ndarray | None = None
+    #: Scale the gauge has applied to the path so far; the search's accepted
+    #: hypotheses are photometric depths found under the stored poses, so they
+    #: scale with it.
+    search_scale: float = 1.0
+
+    def search_depth(self, lv: int) -> np.ndarray | None:
+        """``Z_s`` on level ``lv`` (its photometric pixels rescaled by the gauge)."""
+        if self.z_search is None or self.search_accepted is None:
+            return None
+        z = np.where(self.search_accepted, self.z_search * self.search_scale, self.z_search)
+        return z if lv == self.search_lv else _resize_depth(z, self.plan.shapes[lv])
 
     @property
     def cfg(self) -> ClassicConfig:
@@ -304,12 +318,15 @@ def _pose_problem(problem: LevelProblem, blur_px: float) -> LevelProblem:
                                get_image=lambda i: blur(get(i)), s2=None)
 
 
-def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray,
-                weight: np.ndarray | None, indices) -> float:
-    """Pose step of every frame of a level at depth ``z``, then the scale gauge.
+def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indices) -> None:
+    """Pose step of every frame of a level at depth ``z``, keeping the path scale.
 
-    Updates ``problem.frames`` to the new poses and returns the gauge factor ``g``
-    by which the caller divides its depth.
+    The per-frame steps correct each frame's own error; the common scale of the
+    path is left to the scale gauge (:func:`_gauge`), so the steps' net change of
+    it is undone (on a scene dominated by a plane, a translation scale and a
+    rotation move the plane's image alike, and the per-frame steps were measured
+    to drift the path scale back toward the stored one). Updates
+    ``problem.frames``.
     """
     cfg = run.cfg
     t0 = time.perf_counter()
@@ -317,21 +334,47 @@ def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray,
     pp.calibrate_scale(z, [problem.frames[k] for k in indices])
     var = pose_step.residual_variance(pp)
     run.bar.set_postfix_str(f"level {lv} poses")
+    scale_before = run.poses.path_scale()
     for k in indices:
         i = run.plan.qry[k]
         pose_step.refine_frame_pose(pp, run.poses, i, lv, z, var, cfg.pose_iterations,
                                     cfg.max_step_px)
         pp._rays.clear()
         run.bar.update(cfg.pose_iterations + 1)
-    w = np.ones_like(z) if weight is None else weight
-    g = pose_step.fix_scale(run.poses, z, problem.z_lidar, w, cfg.lidar_scale_sigma,
-                            cfg.pose_sigma_rel)
+    run.poses.renormalise_path_scale(scale_before)
     problem.frames = run.poses.geometries(run.plan.qry, lv)
     problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
-    run.pose_log.append({"level": lv, "shape": list(problem.shape), "scale": g,
+    run.pose_log.append({"level": lv, "shape": list(problem.shape),
                          "seconds": time.perf_counter() - t0})
     run.timings["pose_seconds"] += time.perf_counter() - t0
-    return g
+
+
+def _gauge(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> LevelState:
+    """The scale gauge: translations and the photometric share of the depth divided
+    by the LiDAR/stored-path scale factor ``g`` (:func:`~.poses.fix_scale`)."""
+    cfg = run.cfg
+    share = state.c0 if state.c0 is not None else np.ones_like(state.dz)
+    z = state.depth()
+    # against the phone depth itself (Z_avg), not the LiDAR target Z_s: near depth
+    # edges Z_s holds the plane sweep's photometric winners, found under the
+    # stored poses and so carrying their path-scale error
+    g = pose_step.fix_scale(run.poses, z, run.z_lidar(lv), share, cfg.lidar_scale_sigma,
+                            cfg.pose_sigma_rel)
+    # the photometric share c0 of each pixel's depth scales with the path;
+    # textureless pixels stay with the LiDAR term, which is not scale-invariant
+    # (rescaling them too left a large low-texture table 2.5 % off the LiDAR)
+    z_new = z * (1.0 + share * (1.0 / g - 1.0))
+    if run.z_search is not None and cfg.use_offsets:
+        run.search_scale /= g
+        base = run.search_depth(lv)
+        assert base is not None
+        if problem.z_lidar is state.base:  # lidar_target "search": the same array
+            problem.z_lidar = base
+        state.base = base
+    state.dz = (z_new - state.base) / state.c
+    problem.frames = run.poses.geometries(run.plan.qry, lv)
+    problem._rays.clear()
+    return state
 
 
 def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
@@ -361,6 +404,7 @@ def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
         cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
         lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1))
     run.timings["search_seconds"] = time.perf_counter() - t0
+    run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
     return z_search, search_lv, float(acc.mean())
 
 
@@ -386,7 +430,7 @@ def _level_start(run: _Run, lv: int, state, z_search, search_lv, z_lidar):
     elif z_search is not None:
         # offsets are relative to the search-corrected baseline: smoothing
         # offsets to the blurred Z_avg would spread its edge blur sideways
-        base = z_search if lv == search_lv else _resize_depth(z_search, s)
+        base = run.search_depth(lv)
     else:
         base = z_lidar.copy()
     target = base if (z_search is not None and cfg.lidar_target == "search") else z_lidar
@@ -417,14 +461,16 @@ def _level_loop(run: _Run, z_search, search_lv):
         state, _, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
                                     frames=[problem.frames[k] for k in idx], bar=run.bar,
                                     init_c=init_c)
-        for _ in range(cfg.pose_rounds if run.pose_level(lv) else 0):
-            # poses given the refined depth, then the depth given the new poses
-            g = _pose_round(run, problem, lv, state.depth().astype(np.float32),
-                            state.c0 if state.c0 is not None else None, idx)
-            state.dz = (state.depth() / g - state.base) / state.c
-            state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
-                                        level=lv, frames=[problem.frames[k] for k in idx],
-                                        bar=run.bar, log=log)
+        if run.pose_level(lv):
+            # the depth under the stored poses shows their path scale against the
+            # LiDAR; then alternate per-frame poses, depth, and the gauge
+            state = _gauge(run, problem, lv, state)
+            for _ in range(cfg.pose_rounds):
+                _pose_round(run, problem, lv, state.depth().astype(np.float32), idx)
+                state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
+                                            level=lv, frames=[problem.frames[k] for k in idx],
+                                            bar=run.bar, log=log)
+                state = _gauge(run, problem, lv, state)
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
         logs.append(log)

@@ -234,7 +234,7 @@ class ClassicConfig:
     pose_max_level_pixels: int = 200_000
     pose_refit_iterations: int = 2
     pose_rounds: int = 2
-    pose_blur_px: float = 1.0
+    pose_blur_px: float = 2.0
     lidar_scale_sigma: float = 0.01
 
     def to_dict(self) -> dict:

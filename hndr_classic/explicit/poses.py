@@ -14,7 +14,11 @@ part of the level objective (docs/explicit-solver.md)::
     E_q(xi) = sum_x rho(P_q(x; z, xi)) / var + rho_prior(|xi|_S^2)
 
 with ``var`` the photometric residual variance of the level (estimated from the
-data: the median patch energy at the level's start), and
+data: the median patch energy at the level's start), ``xi`` measured from the
+stored pose with its translation scaled by the scale gauge's factor so far (the
+path scale is its own unknown: without this, on a scene dominated by one plane,
+where a translation scale and a rotation move the plane's image alike, the
+per-frame prior pulled every translation back to the stored path's scale), and
 ``|xi|_S^2 = sum_k (xi_k / sigma_k)^2`` the prior's Mahalanobis norm with
 ``sigma = (sigma_rot x 3, sigma_t,q x 3)``, ``sigma_t,q = sqrt(sigma_abs^2 +
 (sigma_rel |b_q|)^2)`` (``b_q`` the stored baseline: tracking error grows with the
@@ -31,7 +35,8 @@ product, so its gradient is the filtered weight times the per-pixel one).
 
 Scale gauge: photometry sees only depth / baseline. :func:`fix_scale` divides the
 depth and every translation by a common factor chosen from the LiDAR
-(``median(z / Z_lidar)`` over textured pixels) and from the stored path (the
+(from ``z / Z_lidar`` over pixels whose depth the photometry sets,
+:func:`lidar_scale`) and from the stored path (the
 least-squares ratio of refined to stored translations), weighted by the inverse
 variances ``lidar_scale_sigma`` and ``pose_scale_sigma``: "LiDAR fixes the
 scale, photometry the shape", with the stored path as a weak second opinion.
@@ -136,10 +141,20 @@ class FramePose:
     prior: PosePrior
     steps: int = 0
     rejected: int = 0
+    prior_scale: float = 1.0
+
+    @property
+    def T_prior(self) -> np.ndarray:
+        """The prior's centre: the stored pose with its translation scaled by the
+        path scale the gauge has applied so far (the path-scale error is a global
+        unknown of its own; the per-frame prior is about the rest)."""
+        T = self.T_stored.copy()
+        T[:3, 3] *= self.prior_scale
+        return T
 
     @property
     def xi(self) -> np.ndarray:
-        return pose_correction(self.T, self.T_stored)
+        return pose_correction(self.T, self.T_prior)
 
 
 @dataclass
@@ -171,6 +186,15 @@ class PoseSet:
         for fp in self.frames.values():
             fp.T = fp.T.copy()
             fp.T[:3, 3] *= factor
+            fp.prior_scale *= factor
+
+    def renormalise_path_scale(self, target: float) -> None:
+        """Scale the current translations so that :meth:`path_scale` is ``target``."""
+        now = self.path_scale()
+        if now > 0 and target > 0:
+            for fp in self.frames.values():
+                fp.T = fp.T.copy()
+                fp.T[:3, 3] *= target / now
 
     def path_scale(self) -> float:
         """Least-squares ratio of the current to the stored translations."""
@@ -389,25 +413,33 @@ def residual_variance(problem: LevelProblem) -> float:
     return max(problem.scale2 / problem.robust_scale, 1e-12)
 
 
-def lidar_scale(z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray) -> float:
-    """Weighted median of ``z / Z_lidar``: how much deeper than the LiDAR the depth is.
+def lidar_scale(z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray,
+                min_weight: float = 0.5) -> float:
+    """How much deeper than the LiDAR the photometric depth is (a ratio near 1).
+
+    A pixel's depth is a blend: the fraction ``w = c0 = H / (H + kappa)`` of it is
+    set by the photometry (under the current poses' scale ``s``), the rest follows
+    the LiDAR term, so ``z / Z_lidar - 1 ~ w (s - 1)``. Each pixel with
+    ``w >= min_weight`` therefore votes ``1 + (z / Z_lidar - 1) / w``, and the
+    median of the votes is returned (robust to depth edges, where ``Z_lidar`` is
+    blurred). A plain weighted median of ``z / Z_lidar`` was measured to
+    under-correct a -3.3 % path scale by half on a tabletop scene whose large
+    low-texture table follows the LiDAR whatever the scale.
 
     Parameters
     ----------
     z, z_lidar : (H, W) arrays
         Current depth and the LiDAR depth (metres).
     weight : (H, W) array
-        Non-negative; the photometric confidence, so that textureless pixels (which
-        follow the LiDAR term whatever the scale) do not vote.
+        The photometric share ``c0`` of each pixel's depth, in [0, 1].
+    min_weight : float
+        Pixels whose depth is less photometric than this do not vote.
     """
-    ok = np.isfinite(z) & np.isfinite(z_lidar) & (z_lidar > 0) & (weight > 0)
+    ok = np.isfinite(z) & np.isfinite(z_lidar) & (z_lidar > 0) & (weight >= min_weight)
     if ok.sum() < 16:
         return 1.0
-    r = (z[ok] / z_lidar[ok]).ravel()
-    w = weight[ok].ravel()
-    order = np.argsort(r)
-    cw = np.cumsum(w[order])
-    return float(r[order][np.searchsorted(cw, 0.5 * cw[-1])])
+    votes = 1.0 + (z[ok] / z_lidar[ok] - 1.0) / weight[ok]
+    return float(np.median(votes))
 
 
 def combined_scale(s_lidar: float, s_path: float, lidar_sigma: float, path_sigma: float) -> float:

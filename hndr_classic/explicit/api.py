@@ -430,7 +430,9 @@ def _level_start(run: _Run, lv: int, state, z_search, search_lv, z_lidar):
     elif z_search is not None:
         # offsets are relative to the search-corrected baseline: smoothing
         # offsets to the blurred Z_avg would spread its edge blur sideways
-        base = run.search_depth(lv)
+        zs = run.search_depth(lv)
+        assert zs is not None  # _search set it along with z_search
+        base = zs
     else:
         base = z_lidar.copy()
     target = base if (z_search is not None and cfg.lidar_target == "search") else z_lidar

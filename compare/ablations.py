@@ -97,11 +97,14 @@ ABLATIONS: dict[str, Ablation] = {
         ),
         Ablation(
             "poses", "Stored poses vs refined poses",
-            (Variant("stored poses"),
+            # explicit on both sides: refine_poses is on by default for classic
+            # and off for the neural presets
+            (Variant("stored poses", overrides=(("refine_poses", False),)),
              Variant("refined poses", overrides=(("refine_poses", True),))),
             uses_config=True,
-            expectation="With tracking error, learned pose corrections should lower the "
-                        "ground-truth error; with exact poses they should change little.",
+            expectation="With tracking error, refined (classic) or learned (neural) pose "
+                        "corrections should lower the ground-truth error; with exact poses "
+                        "they should change little.",
         ),
     ]
 }

@@ -175,3 +175,15 @@ def test_flow_jacobian_matches_projection_jacobian():
     for k in range(6):
         np.testing.assert_allclose(du[k].ravel(), J[:, 0, k], rtol=1e-4, atol=1e-3)
         np.testing.assert_allclose(dv[k].ravel(), J[:, 1, k], rtol=1e-4, atol=1e-3)
+
+
+def test_poses_ablation_switches_refinement_both_ways():
+    from compare.ablations import ABLATIONS
+    from hndr_classic.explicit.config import load_config
+
+    v = {x.label: dict(x.overrides) for x in ABLATIONS["poses"].variants}
+    assert v == {"stored poses": {"refine_poses": False},
+                 "refined poses": {"refine_poses": True}}
+    # classic refines by default, so the "stored" variant must switch it off
+    assert load_config().refine_poses is True
+    assert load_config(overrides=v["stored poses"]).refine_poses is False

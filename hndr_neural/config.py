@@ -216,7 +216,7 @@ class TrainConfig:
     pose_sigma_t_mm: float = 0.1
     pose_sigma_t_frac: float = 0.03
     pose_sigma_rot_deg: float = 0.01
-    pose_lr: float = 0.05
+    pose_lr: float = 0.2
     pose_noise_px: float = 2.0
     pose_warmup_epochs: int = 0
 

@@ -280,6 +280,85 @@ def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
     return out, finite
 
 
+def sample_patches_zero_padded(image_flat: torch.Tensor, shape: tuple[int, int],
+                               u: torch.Tensor, v: torch.Tensor, patch_size: int,
+                               win_offsets: torch.Tensor | None = None,
+                               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sample_patches_window_zero`, fast: patches entirely inside the image
+    (nearly all of them) take the unmasked :func:`sample_patches_window` path,
+    which gives the same values there; only the others are masked.
+
+    Returns
+    -------
+    patches : (M, K*K, C) tensor
+    finite : (M,) bool tensor
+    """
+    out, inside = sample_patches_window(image_flat, shape, u, v, patch_size, win_offsets)
+    finite = torch.isfinite(u) & torch.isfinite(v)
+    edge = (~inside).nonzero()[:, 0]
+    if edge.numel():
+        sub, _ = sample_patches_window_zero(image_flat, shape, u[edge], v[edge], patch_size)
+        out[edge] = sub   # in place: lerp's backward does not need its output
+    return out, finite
+
+
+def gaussian_patch_mean(map_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
+                        v: torch.Tensor, g1: torch.Tensor, zero_pad: bool = True,
+                        ) -> torch.Tensor:
+    """``mean_k(g_k * M(x + o_k))`` over the ``K x K`` bilinear patch of a 1-channel
+    map with the separable weights ``g_k = g1[dy] g1[dx]`` (the public code's
+    confidence sample).
+
+    All samples of a patch share their sub-pixel phase, so the weighted sum of the
+    patch's bilinear samples is ``a^T W b`` over the ``(K+1)^2`` pixel window ``W``
+    with ``a_i = g1[i] (1 - fv) + g1[i-1] fv`` (likewise ``b`` with ``fu``): one
+    window gather and no per-sample interpolation.
+
+    Parameters
+    ----------
+    map_flat : (H*W,) tensor
+    shape : (H, W)
+    u, v : (M,) tensors
+    g1 : (K,) tensor
+        1-D weights.
+    zero_pad : bool
+        Patches not entirely inside read zeros outside (``grid_sample`` zero padding);
+        otherwise they are computed from a clamped window (callers drop them).
+
+    Returns
+    -------
+    mean : (M,) tensor
+    """
+    H, W = shape
+    K = g1.shape[0]
+    r = (K - 1) // 2
+    valid = (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)
+    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, W - 1 - r)
+    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, H - 1 - r)
+    with torch.no_grad():
+        u0 = torch.floor(uc).clamp_(max=W - 2 - r)
+        v0 = torch.floor(vc).clamp_(max=H - 2 - r)
+        base = (v0.long() - r) * W + (u0.long() - r)
+        idx = (base[:, None] + window_offsets(K, W, u.device)[None, :]).reshape(-1)
+    M = u.shape[0]
+    win = map_flat.index_select(0, idx).view(M, K + 1, K + 1).to(u.dtype)
+    g = g1.to(u.dtype)
+    g_lo = torch.cat([g, g.new_zeros(1)])          # g1[i], 0 past the end
+    g_hi = torch.cat([g.new_zeros(1), g])          # g1[i-1]
+    fu = (uc - u0)[:, None]
+    fv = (vc - v0)[:, None]
+    b = g_lo * (1 - fu) + g_hi * fu                # (M, K+1)
+    a = g_lo * (1 - fv) + g_hi * fv
+    out = torch.einsum("mi,mij,mj->m", a, win, b) / (K * K)
+    if zero_pad:
+        edge = (~valid).nonzero()[:, 0]
+        if edge.numel():
+            sub, _ = sample_patches_window_zero(map_flat[:, None], shape, u[edge], v[edge], K)
+            w2 = (g[:, None] * g[None, :]).reshape(-1)
+            out[edge] = (sub[..., 0] * w2).mean(dim=-1)
+    return out
+
+
 def unnormalised_gaussian_tensor(patch_size: int, sigma: float | None = None, device=None,
                                  dtype=torch.float32) -> torch.Tensor:
     """The public code's ``gkern``: ``exp(-d^2 / (2 sigma^2))`` with peak 1 (not

@@ -41,12 +41,13 @@ from hndr_neural.config import NeuralConfig
 from hndr_neural.data import FrameData
 from hndr_neural.geometry import (
     bilinear_sample,
+    gaussian_patch_mean,
     image_to_depth_grid,
     patch_weight_tensor,
     project,
     ray_directions,
     sample_patches_window,
-    sample_patches_window_zero,
+    sample_patches_zero_padded,
     transform_points,
     unnormalised_gaussian_tensor,
     unproject,
@@ -110,10 +111,10 @@ class DepthModel(nn.Module):
         if self.conf_sample == "point":
             c, _ = bilinear_sample(flat, self.conf_shape, u, v)
             return torch.relu(c)
-        sampler = sample_patches_window_zero if self.zero_pad else sample_patches_window
-        patch, _ = sampler(flat[:, None], self.conf_shape, u.reshape(-1), v.reshape(-1),
-                           self.patch_size)
-        c = (patch[..., 0] * self.conf_kernel.to(patch.dtype)).mean(dim=-1)
+        K = self.patch_size
+        g1 = self.conf_kernel.reshape(K, K)[K // 2]     # the separable 1-D factor
+        c = gaussian_patch_mean(flat, self.conf_shape, u.reshape(-1), v.reshape(-1), g1,
+                                self.zero_pad)
         return torch.relu(c).reshape(u.shape)
 
     def pose_correction(self, row: int) -> torch.Tensor | None:
@@ -279,7 +280,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     u, v, jitter = sample_centres(gen, M, data.shape, m, t.sample_region, t.jitter_px)
     u, v, jitter = u.to(dev, dtype), v.to(dev, dtype), jitter.to(dev, dtype)
     zero_pad = t.out_of_bounds == "zero"
-    sampler = sample_patches_window_zero if zero_pad else sample_patches_window
+    sampler = sample_patches_zero_padded if zero_pad else sample_patches_window
 
     K_q, K_r = data.K[row], data.K[0]
     # The refined point's round trip: the code unprojects the reference pixel with
@@ -662,7 +663,7 @@ def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
         else:
             z = z_flat[r0 * W0:r1 * W0]
         if zero_pad:
-            rgb = sample_patches_window_zero(data.images[0], data.shape, uw, vw, 1)[0][:, 0]
+            rgb = sample_patches_zero_padded(data.images[0], data.shape, uw, vw, 1)[0][:, 0]
         else:
             rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
         un, vn = uw, vw

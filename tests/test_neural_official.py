@@ -263,3 +263,24 @@ def test_harness_ablations_offer_presets_and_pose_refinement():
     assert dict(refined.overrides) == {"refine_poses": True} and refined.preset == "quick"
     for name in ("quick", "paper", "official"):          # every preset accepts the override
         assert load_config(name, overrides=dict(refined.overrides)).train.refine_poses
+
+
+def test_fast_zero_padded_paths_equal_the_masked_sampler():
+    from hndr_neural.geometry import gaussian_patch_mean, sample_patches_zero_padded
+    rng = np.random.default_rng(3)
+    img = torch.tensor(rng.random((20 * 16, 3)), dtype=torch.float64, requires_grad=True)
+    u = torch.as_tensor(rng.uniform(-8, 24, 300), dtype=torch.float64).requires_grad_()
+    v = torch.as_tensor(rng.uniform(-8, 28, 300), dtype=torch.float64).requires_grad_()
+    a, _ = sample_patches_window_zero(img, (20, 16), u, v, 5)
+    b, _ = sample_patches_zero_padded(img, (20, 16), u, v, 5)
+    ga = torch.autograd.grad(a.sum(), (img, u, v))
+    gb = torch.autograd.grad(b.sum(), (img, u, v))
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-10)
+    g1 = torch.as_tensor(np.exp(-np.arange(-2, 3) ** 2 / (2 * 1.0**2)))
+    m = img[:, 0]
+    fast = gaussian_patch_mean(m, (20, 16), u, v, g1)
+    slow = (sample_patches_window_zero(m[:, None], (20, 16), u, v, 5)[0][..., 0]
+            * (g1[:, None] * g1[None, :]).reshape(-1)).mean(dim=-1)
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-12)

@@ -97,7 +97,8 @@ class DepthModel(nn.Module):
 
     @property
     def conf_shape(self) -> tuple[int, int]:
-        return tuple(self.confidence.shape)
+        H, W = self.confidence.shape
+        return int(H), int(W)
 
     def confidence_at(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """``relu`` of ``C`` sampled at working-size pixels, (M,).
@@ -112,7 +113,8 @@ class DepthModel(nn.Module):
             c, _ = bilinear_sample(flat, self.conf_shape, u, v)
             return torch.relu(c)
         K = self.patch_size
-        g1 = self.conf_kernel.reshape(K, K)[K // 2]     # the separable 1-D factor
+        kernel: torch.Tensor = self.conf_kernel  # type: ignore[assignment]
+        g1 = kernel.reshape(K, K)[K // 2]                # the separable 1-D factor
         c = gaussian_patch_mean(flat, self.conf_shape, u.reshape(-1), v.reshape(-1), g1,
                                 self.zero_pad)
         return torch.relu(c).reshape(u.shape)
@@ -127,8 +129,9 @@ class DepthModel(nn.Module):
         if self.pose_delta is None or row == 0:
             return None
         p = self.pose_delta[row]
-        t = p[:3] * self.pose_sigmas[row, 0]
-        w = p[3:] * self.pose_sigmas[row, 1]
+        sig: torch.Tensor = self.pose_sigmas  # type: ignore[assignment]
+        t = p[:3] * sig[row, 0]
+        w = p[3:] * sig[row, 1]
         zero = w.new_zeros(())
         wx = torch.stack([torch.stack([zero, -w[2], w[1]]),
                           torch.stack([w[2], zero, -w[0]]),

@@ -70,8 +70,14 @@ def parse_frame_spec(spec: str | None, num_frames: int) -> list[int] | None:
             return list(range(0, num_frames, k))
         if ":" in spec:
             a, b = spec.split(":", 1)
-            return list(range(int(a or 0), int(b or num_frames)))
+            start, stop = int(a or 0), int(b or num_frames)
+            if start < 0 or stop < 0:
+                raise HndrError(f"frames: {spec!r} has a negative frame index")
+            # clamp before building the list: '1:100000000000' must not allocate it
+            return list(range(min(start, num_frames), min(stop, num_frames)))
         return [int(x) for x in spec.split(",") if x.strip()]
+    except HndrError:
+        raise
     except ValueError:
         raise HndrError(
             f"frames: cannot parse {spec!r} (use 'all', 'stride:K', 'A:B' or '1,2,3')"
@@ -88,6 +94,7 @@ def reproject_depth_to_ref(bundle: Bundle, i: int, ref: int = 0):
     depth_ref : (M,) float64 array
         z of each point in the reference camera.
     """
+    assert bundle.depths is not None  # frame bundles only
     depth = bundle.depths[i]
     valid = np.isfinite(depth)
     pix = pixel_grid(depth.shape)[valid]
@@ -190,12 +197,14 @@ def z_avg_lowres(bundle: Bundle, frames=None, ref: int = 0) -> tuple[np.ndarray,
     """
     if not bundle.has_images:
         raise HndrError(f"{bundle.path.name}: pose-only bundle has no depth maps")
+    assert bundle.depth_shape is not None  # set whenever has_images
+    depth_shape = bundle.depth_shape
     idx = select_frames(bundle, frames, include_ref=True)
-    acc = np.zeros(bundle.depth_shape)
-    wgt = np.zeros(bundle.depth_shape)
+    acc = np.zeros(depth_shape)
+    wgt = np.zeros(depth_shape)
     for i in idx:
         pix, z = reproject_depth_to_ref(bundle, i, ref)
-        a, w = splat_bilinear(pix, z, bundle.depth_shape)
+        a, w = splat_bilinear(pix, z, depth_shape)
         acc += a
         wgt += w
     valid = wgt > 0.1
@@ -220,6 +229,7 @@ def z_avg(bundle: Bundle, frames=None, ref: int = 0) -> np.ndarray:
         Metres, camera z of the reference frame.
     """
     low, _ = z_avg_lowres(bundle, frames, ref)
+    assert bundle.image_shape is not None  # z_avg_lowres rejected pose-only bundles
     return upsample_depth(low, bundle.image_shape)
 
 
@@ -230,6 +240,7 @@ def single_frame_depth(bundle: Bundle, i: int = 0) -> np.ndarray:
     -------
     depth : (H, W) float32 array
     """
+    assert bundle.depths is not None and bundle.image_shape is not None  # frame bundles only
     d = bundle.depths[i]
     filled = fill_holes_nearest(d, np.isfinite(d))
     return upsample_depth(filled, bundle.image_shape)
@@ -243,8 +254,12 @@ def refine_zavg(bundle: Bundle, request: RefineRequest | None = None) -> DepthRe
     """
     request = request or RefineRequest()
     t0 = time.perf_counter()
+    if request.frames is not None and not [i for i in request.frames if i != 0]:
+        # as classic and evaluate do: an empty selection is a mistake, not "frame 0"
+        raise HndrError("frames: no query frame selected")
     frames = None if request.frames is None else sorted(set(request.frames) | {0})
     low, coverage = z_avg_lowres(bundle, frames)
+    assert bundle.image_shape is not None  # z_avg_lowres rejected pose-only bundles
     depth = upsample_depth(low, bundle.image_shape)
     conf = upsample_depth(coverage, bundle.image_shape)
     runtime = time.perf_counter() - t0

@@ -18,6 +18,7 @@ from hndr_neural.train import Trainer, refined_poses, resolve_device
 
 def bundle_fingerprint(bundle: Bundle, frames: list[int], cfg: NeuralConfig) -> dict:
     """What a checkpoint must match to be resumed on this bundle."""
+    assert bundle.image_shape is not None and bundle.K is not None  # a frame bundle
     return {
         "bundle": bundle.path.name,
         "num_frames": int(bundle.num_frames),
@@ -68,7 +69,7 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     DepthResult
         ``depth`` (H, W) metres, ``confidence`` = normalised ``relu(C)``,
         ``method="neural"``; ``extras`` holds the offset map, ``z_avg`` and, with
-        ``train.refine_poses``, ``"T_qry_from_ref"``: (num_frames, 4, 4) float64,
+        ``train.refine_poses``, ``DepthResult.T_qry_from_ref``: (num_frames, 4, 4) float64,
         OpenCV axes, every bundle frame's relative pose to the reference as used
         (the learned ``exp(xi) @ T`` for the trained frames, the stored pose for
         frames not trained on, identity at the reference).
@@ -79,6 +80,7 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     trainer, frames = prepare_trainer(bundle, request, cfg)
     history = trainer.train()
     if cfg.train.lidar_init == "constant_1m":   # no-LiDAR ablation: Z = 1 m
+        assert bundle.image_shape is not None  # the trainer was built from its frames
         z0 = np.ones(bundle.image_shape, np.float32)
     else:
         z0 = z_avg(bundle, sorted(set(frames) | {0}))
@@ -95,11 +97,13 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
         "final_lidar_loss": last.get("lidar"),
     })
     extras = {"offset": offset, "z_avg": z0}
+    T_out = None
     if cfg.train.refine_poses:
         ref = trainer.data.frame_ids[0]
         T_all = np.stack([bundle.T_qry_from_ref(i, ref) for i in range(bundle.num_frames)])
         learned = refined_poses(trainer.model, trainer.data)
         for row, i in enumerate(trainer.data.frame_ids):
             T_all[i] = learned[row]
-        extras["T_qry_from_ref"] = T_all.astype(np.float64)
-    return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras)
+        T_out = T_all.astype(np.float64)
+    return DepthResult(depth, conf, "neural", runtime, config=config, extras=extras,
+                       T_qry_from_ref=T_out)

@@ -73,6 +73,9 @@ class DepthModel(nn.Module):
         required with ``train.refine_poses``.
     """
 
+    conf_kernel: torch.Tensor  # buffers, registered in __init__
+    pose_sigmas: torch.Tensor
+
     def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray,
                  pose_sigmas: np.ndarray | None = None):
         super().__init__()
@@ -364,6 +367,31 @@ def cpu_threads(requested: int) -> int:
     return 1 if busy else torch.get_num_threads()
 
 
+def _check_checkpoint_structure(state, path) -> None:
+    """Refuse a checkpoint that is not the dict :meth:`Trainer.state` writes, in one
+    line, before any of it is used (a list, no "model", a non-integer epoch, NaN
+    weights that would silently produce an all-NaN depth map)."""
+    if not isinstance(state, dict):
+        raise HndrError(f"{path}: checkpoint is a {type(state).__name__}, expected a dict")
+    missing = [k for k in ("version", "epoch", "model", "optimizer", "scheduler", "history")
+               if k not in state]
+    if missing:
+        raise HndrError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    epoch = state["epoch"]
+    if type(epoch) is not int or not 0 <= epoch <= 10_000_000:
+        raise HndrError(f"{path}: checkpoint epoch {epoch!r} is not a non-negative integer")
+    for key in ("model", "optimizer", "scheduler"):
+        if not isinstance(state[key], dict):
+            raise HndrError(f"{path}: checkpoint '{key}' is not a state dict")
+    if not isinstance(state["history"], list):
+        raise HndrError(f"{path}: checkpoint 'history' is not a list")
+    for name, t in state["model"].items():
+        if not isinstance(t, torch.Tensor):
+            raise HndrError(f"{path}: checkpoint weight {name!r} is not a tensor")
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise HndrError(f"{path}: checkpoint weight {name!r} has NaN or infinite values")
+
+
 def epoch_generator(seed: int, epoch: int) -> torch.Generator:
     """A CPU generator determined by (seed, epoch) alone, so a resumed run draws
     exactly what the uninterrupted one would."""
@@ -463,6 +491,7 @@ class Trainer:
 
     def _try_resume(self) -> None:
         path = self.checkpoint_path
+        assert path is not None  # __init__ refuses resume without a work_dir
         if not path.exists():
             warnings.warn(f"resume: no checkpoint in {self.work_dir}; starting from scratch", stacklevel=2)
             return
@@ -470,6 +499,7 @@ class Trainer:
             state = torch.load(path, map_location=self.device, weights_only=True)
         except Exception as exc:  # corrupt or foreign file: say so in one line
             raise HndrError(f"{path}: cannot read checkpoint ({exc.__class__.__name__})") from None
+        _check_checkpoint_structure(state, path)
         if state.get("version") != CHECKPOINT_VERSION:
             raise HndrError(f"{path}: checkpoint version {state.get('version')} is not supported")
         if state.get("config") != self.cfg.model_dict():
@@ -479,10 +509,14 @@ class Trainer:
             raise ConfigError(f"{path}: checkpoint belongs to another bundle or frame selection")
         if state.get("seed") != self.seed:
             raise ConfigError(f"{path}: checkpoint used seed {state.get('seed')}, not {self.seed}")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.epoch = int(state["epoch"])
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+            raise HndrError(f"{path}: checkpoint does not fit this model ({first})") from None
+        self.epoch = state["epoch"]
         self.history = list(state["history"])
 
     def write_loss_log(self) -> None:
@@ -508,7 +542,7 @@ class Trainer:
                  else torch.arange(nq)) + 1
         lr = self.optimizer.param_groups[0]["lr"]
         zero = torch.zeros((), dtype=self.data.K.dtype, device=self.device)
-        sums = {"photometric": zero.clone(), "lidar": zero.clone(), "steps": 0}
+        photo_sum, lidar_sum, steps = zero.clone(), zero.clone(), 0
         self.model.train()
         bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
@@ -519,26 +553,26 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             res.loss.backward()
             self.optimizer.step()
-            sums["photometric"] += res.photometric
-            sums["lidar"] += res.lidar
-            sums["steps"] += 1
+            photo_sum += res.photometric
+            lidar_sum += res.lidar
+            steps += 1
         if cfg.confidence.median_size > 1 and cfg.confidence.learnable:
             with torch.no_grad():
                 self.model.confidence.copy_(
                     median_filter(self.model.confidence, cfg.confidence.median_size,
                                   padding=cfg.confidence.median_padding))
         self.scheduler.step()
-        n = max(sums["steps"], 1)
-        sums["photometric"] = float(sums["photometric"])
-        sums["lidar"] = float(sums["lidar"])
+        n = max(steps, 1)
+        photometric = float(photo_sum)
+        lidar = float(lidar_sum)
         self.epoch += 1
         row = {
             "epoch": self.epoch,
-            "photometric": sums["photometric"] / n,
-            "lidar": sums["lidar"] / n,
-            "total": (sums["photometric"] + cfg.train.alpha * sums["lidar"]) / n,
+            "photometric": photometric / n,
+            "lidar": lidar / n,
+            "total": (photometric + cfg.train.alpha * lidar) / n,
             "lr": lr,
-            "steps": sums["steps"],
+            "steps": steps,
             "seconds": time.perf_counter() - t0,
         }
         self.history.append(row)

@@ -8,12 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
+from hndr_classic.atomic import refuse_overwrite
 from hndr_classic.bundle import load_bundle
+from hndr_classic.errors import HndrError
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
 from hndr_classic.metrics import depth_metrics
 from hndr_classic.photometric import photometric_error, resize_depth
-from hndr_classic.result import RefineRequest, load_depth_file, save_result
+from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
+from hndr_classic.result import RefineRequest, load_depth_file, load_result_poses, save_result
 
 
 def inspect_bundle(bundle) -> dict:
@@ -67,14 +70,52 @@ def _cmd_inspect(args) -> int:
 def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False) -> dict:
     """PE and (when the bundle has ``gt_depth``) ground-truth metrics of a depth map.
 
-    A depth map of another size is bilinearly resized to the image first.
+    A depth map of another size is bilinearly resized to the image first. Pixels the
+    map leaves undefined (non-finite or non-positive) are not dropped: they are
+    filled with the bundle's ``Z_avg`` (all frames) and counted, so the headline PE
+    and GT figures cover every reference pixel / every valid ground-truth pixel, and
+    a map with holes scores the baseline there. ``pe_coverage`` (fraction of
+    reference pixels the map defines) and ``gt_coverage`` (fraction of valid
+    ground-truth pixels) say how much was the method's own.
     """
+    from hndr_classic.lidar import z_avg
+
     depth = resize_depth(depth, bundle.image_shape)
-    pe = photometric_error(bundle, depth, frames=frames, progress=progress)
+    with np.errstate(invalid="ignore"):
+        defined = np.isfinite(depth) & (depth > 0)
+    fill = None if defined.all() else z_avg(bundle)
+    filled = depth if fill is None else np.where(defined, depth, fill)
+    pe = photometric_error(bundle, filled, frames=frames, progress=progress)
     out = {"pe_mae": pe.mae, "pe_mse": pe.mse, "pe_frames": len(pe.frames),
-           "pe_samples": pe.n_samples}
+           "pe_samples": pe.n_samples, "pe_coverage": float(defined.mean())}
     if bundle.gt_depth is not None:
-        out.update(depth_metrics(depth, bundle.gt_depth))
+        out.update(depth_metrics(depth, bundle.gt_depth, fill=fill))
+    return out
+
+
+def evaluate_poses(bundle, T_qry_from_ref=None) -> dict:
+    """Relative-pose errors of the stored (and, if given, refined) poses.
+
+    Empty unless the bundle has ``gt_world_to_camera``. Keys
+    ``pose_{stored,refined}_{translation_rms_mm,rotation_rms_deg,baseline_scale_pct}``
+    (see :func:`hndr_classic.pose_metrics.relative_pose_errors`).
+    """
+    if bundle.gt_T_cam_from_world is None or bundle.num_frames < 2:
+        return {}
+    T_true = relative_poses(bundle.gt_T_cam_from_world)
+    poses = {"stored": relative_poses(bundle.T_cam_from_world)}
+    if T_qry_from_ref is not None:
+        if T_qry_from_ref.shape[0] != bundle.num_frames:
+            from hndr_classic.errors import HndrError
+
+            raise HndrError(f"T_qry_from_ref: {T_qry_from_ref.shape[0]} poses for a bundle of "
+                            f"{bundle.num_frames} frames")
+        poses["refined"] = T_qry_from_ref
+    out = {}
+    for name, T in poses.items():
+        err = relative_pose_errors(T, T_true)
+        for key in ("translation_rms_mm", "rotation_rms_deg", "baseline_scale_pct"):
+            out[f"pose_{name}_{key}"] = err[key]
     return out
 
 
@@ -83,6 +124,7 @@ def _cmd_evaluate(args) -> int:
     depth = load_depth_file(args.depth)
     frames = parse_frame_spec(args.frames, bundle.num_frames)
     result = evaluate_depth(bundle, depth, frames=frames, progress=not args.json)
+    result.update(evaluate_poses(bundle, load_result_poses(args.depth)))
     if args.json:
         print(json.dumps(result))
     else:
@@ -95,7 +137,19 @@ def _cmd_refine(args) -> int:
     from compare.methods import get_method
     from hndr_classic.viz import save_depth_pngs
 
+    refuse_overwrite(args.out, [args.bundle, args.config])
     spec = get_method(args.method)
+    # Refuse, before any work, options this method would silently ignore.
+    given = {"config": args.config is not None, "preset": args.preset is not None,
+             "device": args.device is not None, "seed": args.seed is not None,
+             "resume": args.resume, "work_dir": args.work_dir is not None}
+    spec.check_options([k for k, v in given.items() if v])
+    export_options = None
+    if args.export is not None:
+        from compare.commands.export import check_out_dir, options_from_args
+
+        export_options = options_from_args(args)
+        check_out_dir(args.export, [args.bundle])
     run = spec.load()
     bundle = load_bundle(args.bundle)
     request = RefineRequest(
@@ -103,14 +157,29 @@ def _cmd_refine(args) -> int:
         config_path=args.config,
         preset=args.preset,
         device=args.device,
-        seed=args.seed,
+        seed=0 if args.seed is None else args.seed,
         resume=args.resume,
         work_dir=args.work_dir,
         progress=not args.quiet,
     )
     result = run(bundle, request)
+    if not np.isfinite(result.depth).any():
+        # a diverged run or a NaN checkpoint: an all-NaN map is not a result
+        raise HndrError(
+            f"{result.method}: the refined depth is NaN or infinite everywhere "
+            "(diverged, or a corrupt checkpoint); nothing written"
+        )
+    if result.T_qry_from_ref is None:
+        result.T_qry_from_ref = relative_poses(bundle.T_cam_from_world)
     save_result(args.out, result)
+    if export_options is not None:
+        from compare.commands.export import run_export
+        from hndr_classic.export import input_from_result
+
+        run_export(input_from_result(result), bundle, args.export, export_options,
+                   quiet=args.quiet)
     if args.save_png:
+        assert bundle.K is not None  # refine needs a bundle with images
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],
                         prefix=f"{result.method}_")
     print(f"{result.method}: wrote {args.out} ({result.runtime_s:.2f} s)", file=sys.stderr)
@@ -132,11 +201,17 @@ def register(sub) -> None:
     p.add_argument("--config", default=None, help="JSON file with method config fields")
     p.add_argument("--preset", default=None, help="method preset (neural: paper|quick|official)")
     p.add_argument("--device", default=None, help="cpu or cuda (neural)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0; neural)")
     p.add_argument("--resume", action="store_true", help="resume from --work-dir checkpoint")
     p.add_argument("--work-dir", default=None, help="folder for checkpoints and logs")
     p.add_argument("--save-png", default=None, type=Path,
                    help="folder for depth, normals and confidence PNGs")
+    p.add_argument("--export", default=None, type=Path, metavar="DIR",
+                   help="also write TIFF/16-bit PNG depth, PLY points and camera JSON "
+                        "(as 'hndr export')")
+    from compare.commands.export import add_export_options
+
+    add_export_options(p, prefix="export-")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_refine)
 

@@ -187,3 +187,37 @@ def test_poses_ablation_switches_refinement_both_ways():
     # classic refines by default, so the "stored" variant must switch it off
     assert load_config().refine_poses is True
     assert load_config(overrides=v["stored poses"]).refine_poses is False
+
+
+def test_fast_pose_step_reaches_the_ipopt_optimum(relief_exact):
+    """The per-frame pose step (patch 1, no robust loss, no blur) against IPOPT on the
+    same objective, on a 28x28 crop of a perturbed frame."""
+    from hndr_classic.explicit.casadi_ref import solve_pose_reference
+    from hndr_classic.explicit.model import FrameGeometry, LevelProblem
+
+    b = relief_exact
+    i = 4
+    I_ref = api.grey(b.image(0))
+    I_q = api.grey(b.image(i))
+    z = b.gt_depth.astype(np.float32)
+    T_true = relative_poses(b.gt_T_cam_from_world)[i]
+    # stored pose 0.1 mm and 0.01 deg off: the optimum lies between it and the truth
+    T_stored = P.apply_correction(np.r_[np.radians([0.01, -0.005, 0.004]), 1e-4, -6e-5, 3e-5],
+                                  T_true)
+    mask = np.zeros(I_ref.shape, bool)
+    mask[200:228, 150:178] = True
+    problem = LevelProblem(I_ref, z, [FrameGeometry.from_pose(i, b.K[0], T_stored, b.K[i])],
+                           lambda _: I_q, patch_size=1, photo_mask=mask, robust="none", s2=1.0)
+    var = 1e-4
+    prior = P.PosePrior(np.radians(0.01), 2e-4)
+    ps = P.PoseSet({i: P.FramePose(i, T_stored.copy(), T_stored.copy(), prior)}, [b.K[0]],
+                   {i: [b.K[i]]})
+    E_fast = P.refine_frame_pose(problem, ps, i, 0, z, var, iterations=15, max_step_px=2.0)
+    xi_fast = ps.frames[i].xi
+    xi_ref, E_ref = solve_pose_reference(problem, T_stored, b.K[0], b.K[i], z, var, prior)
+    # both reach the same objective, and the same pose to a small part of the step
+    assert E_fast == pytest.approx(E_ref, rel=1e-4, abs=1e-3)
+    step = np.linalg.norm(xi_ref[3:])
+    assert step > 1e-5  # the data moved the pose
+    assert np.linalg.norm(xi_fast[3:] - xi_ref[3:]) < 0.05 * step
+    assert np.linalg.norm(xi_fast[:3] - xi_ref[:3]) < 0.05 * np.linalg.norm(xi_ref[:3]) + 1e-7

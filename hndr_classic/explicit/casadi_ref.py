@@ -200,3 +200,65 @@ def exact_objective(problem: LevelProblem, st: LevelState, wts: LevelWeights, ca
     E, _ = objective_expr(problem, st, wts, cams, dz, c, photo)
     f = ca.Function("E", [dz, c], [E])
     return float(f(st.dz.ravel(), st.c.ravel()))
+
+
+def solve_pose_reference(problem: LevelProblem, T_stored: np.ndarray, K_ref: np.ndarray,
+                         K_qry: np.ndarray, z: np.ndarray, var: float, prior) -> tuple[np.ndarray, float]:
+    """IPOPT on one frame's pose subproblem at fixed depth (the pose step's optimum).
+
+    Minimises ``sum_x e_x(xi)^2 / var + k^2 log(1 + |xi|_S^2 / k^2)`` over the pixels of
+    ``problem.photo_mask`` with ``e_x(xi) = I_q(pi_q(exp(xi) T_stored X_x)) - I_r(x)``
+    (``X_x`` the reference point at depth ``z``; the image a casadi bilinear
+    interpolant). This is the fast pose step's objective for ``patch_size = 1`` and
+    ``robust = "none"``, where a patch energy is the pixel's squared residual. The
+    rotation enters to first order (``(I + [omega]_x) p + v``), which differs from the
+    fast path's exact exponential by ``|omega|^2`` (~1e-8 here).
+
+    Parameters
+    ----------
+    problem : LevelProblem
+        ``I_ref`` (H, W) and ``get_image``; only the frame's image is used.
+    T_stored : (4, 4) array
+        Stored ``T_qry_from_ref``; the prior's centre and IPOPT's start.
+    K_ref, K_qry : (3, 3) arrays
+    z : (H, W) array
+        Reference depth (metres).
+    var : float
+        Residual variance.
+    prior : PosePrior
+        From :mod:`hndr_classic.explicit.poses`.
+
+    Returns
+    -------
+    xi : (6,) float64 array
+        ``(omega, v)`` of the optimum, relative to ``T_stored``.
+    objective : float
+    """
+    from hndr_classic.geometry.symbolic import project_expr, small_angle_transform_expr
+
+    assert problem.photo_mask is not None
+    vs, us = np.nonzero(problem.photo_mask)
+    K_r_inv = np.linalg.inv(np.asarray(K_ref, np.float64))
+    rays = K_r_inv @ np.stack([us, vs, np.ones_like(us)]).astype(np.float64)
+    X = rays * np.asarray(z, np.float64)[vs, us]
+    P = T_stored[:3, :3] @ X + T_stored[:3, 3:4]  # query-camera points, (3, n)
+    img = problem.get_image(0 if not problem.frames else problem.frames[0].index)
+    interp = image_interpolant(img)
+    xi = ca.MX.sym("xi", 6)
+    k_q = ca.DM(k_vector(K_qry))
+    ref = problem.I_ref[vs, us].astype(np.float64)
+    e2: Any = 0
+    for n in range(P.shape[1]):
+        p = small_angle_transform_expr(xi[0:3], xi[3:6], ca.DM(P[:, n]))
+        pq = project_expr(p, k_q)
+        e = interp(ca.vertcat(pq[1], pq[0])) - ref[n]
+        e2 = e2 + e * e
+    prec = ca.DM(prior.precision)
+    m2 = ca.sum1(prec * xi * xi)
+    k2 = prior.robust_k ** 2
+    f = e2 / var + k2 * ca.log(1 + m2 / k2)
+    opts: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
+                            "ipopt.max_iter": 200}
+    solver = ca.nlpsol("pose_ref", "ipopt", {"x": xi, "f": f}, opts)
+    sol = solver(x0=np.zeros(6))
+    return np.asarray(sol["x"]).ravel(), float(sol["f"])

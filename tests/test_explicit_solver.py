@@ -278,7 +278,12 @@ def test_plane_sweep_recovers_depth_edges(tabletop):
 
     b, cfg = tabletop, ClassicConfig()
     H, W = b.image_shape
-    zl = upsample_depth(z_avg_lowres(b)[0], (H, W)).astype(np.float64)
+    zlow = z_avg_lowres(b)[0]
+    zl = upsample_depth(zlow, (H, W)).astype(np.float64)
+    # the window from the phone depth's own edge blur, as refine_classic sizes it
+    from hndr_classic.explicit.api import search_radius_px
+
+    radius = search_radius_px(cfg, zlow, W)
     # the search frames of refine_classic: the largest baselines
     base = b.baselines_m()
     qs = sorted(range(1, b.num_frames), key=lambda i: -base[i])[: cfg.search_frames]
@@ -289,7 +294,7 @@ def test_plane_sweep_recovers_depth_edges(tabletop):
     p = LevelProblem(imgs[0], zl, fgs, imgs.__getitem__, patch_size=cfg.search_patch_size,
                      area=(1440 / W) ** 2, photo_mask=mask, exact_sampling=False)
     p.calibrate_scale(zl)
-    z, acc = plane_sweep(p, zl, fgs, cfg.search_candidates, cfg.search_window_px * W / 1440,
+    z, acc = plane_sweep(p, zl, fgs, cfg.search_candidates, radius,
                          cfg.search_margin_m, cfg.search_shift_px, cfg.search_accept,
                          cfg.search_min_range_m, cfg.alpha)
     gt = b.gt_depth.astype(np.float64)
@@ -303,7 +308,7 @@ def test_plane_sweep_recovers_depth_edges(tabletop):
     assert 0.02 < acc[m].mean() < 0.5
     np.testing.assert_array_equal(z[~acc], zl[~acc])
     # only where a depth edge is in the window
-    r = int(round(cfg.search_window_px * W / 1440))
+    r = max(1, int(round(radius)))
     span = (ndimage.maximum_filter(zl, 2 * r + 1, mode="nearest")
             - ndimage.minimum_filter(zl, 2 * r + 1, mode="nearest"))
     assert (span[acc] > cfg.search_min_range_m).all()

@@ -154,3 +154,23 @@ def test_zavg_beats_single_frame_on_synth_bundle(tmp_path):
         m_one = depth_metrics(single_frame_depth(b, 0), b.gt_depth)
     assert m_avg["gt_mae_mm"] < 0.9 * m_one["gt_mae_mm"]
     assert m_avg["gt_rmse_mm"] < m_one["gt_rmse_mm"]
+
+
+def test_edge_blur_is_measured_from_the_depth():
+    from scipy import ndimage
+
+    from hndr_classic.lidar import edge_blur_sigma_px
+
+    d = np.full((192, 256), 0.5)
+    d[:, 128:] = 0.7
+    d[60:100, 40:80] = 0.3
+    for sigma in (1.5, 3.0, 5.0):
+        est = edge_blur_sigma_px(ndimage.gaussian_filter(d, sigma))
+        assert est == pytest.approx(sigma, rel=0.15), (sigma, est)
+    # a tilted plane is no edge, however steep the depth range
+    ramp = 0.4 + 0.002 * np.arange(256)[None, :] * np.ones((192, 1))
+    assert edge_blur_sigma_px(ramp) is None
+    # a slope beside a step does not inflate the estimate (a low quantile)
+    slope = 0.002 * np.minimum(np.arange(256), 100)[None, :]  # continuous, no step
+    mixed = ndimage.gaussian_filter(d, 3.0) + slope
+    assert edge_blur_sigma_px(mixed) == pytest.approx(3.0, rel=0.2)

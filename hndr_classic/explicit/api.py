@@ -42,7 +42,7 @@ from hndr_classic.explicit.solver import (
     solve_level,
 )
 from hndr_classic.geometry.camera import scale_intrinsics
-from hndr_classic.lidar import select_frames, upsample_depth, z_avg_lowres
+from hndr_classic.lidar import edge_blur_sigma_px, select_frames, upsample_depth, z_avg_lowres
 from hndr_classic.result import DepthResult, RefineRequest
 
 #: Width of the full-resolution portrait image, the unit of pixel areas.
@@ -377,6 +377,21 @@ def _gauge(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Leve
     return state
 
 
+def search_radius_px(cfg: ClassicConfig, zlow: np.ndarray, level_width: int) -> float:
+    """The plane sweep's window radius on a level ``level_width`` pixels wide.
+
+    ``cfg.search_window_px`` (full-resolution pixels) if set, else
+    ``search_window_sigmas`` x the phone depth's measured edge blur
+    (:func:`~hndr_classic.lidar.edge_blur_sigma_px`, depth-grid pixels), scaled from
+    the depth grid to the level.
+    """
+    if cfg.search_window_px is not None:
+        return cfg.search_window_px * level_width / FULL_WIDTH
+    sigma = edge_blur_sigma_px(zlow)
+    sigma = 2.0 if sigma is None else sigma
+    return cfg.search_window_sigmas * sigma * level_width / zlow.shape[1]
+
+
 def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
     """The plane sweep (stage 3): ``(Z_s, its level, accepted fraction)``."""
     cfg, plan = run.cfg, run.plan
@@ -397,7 +412,8 @@ def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
     lo = hi = None
     if cfg.lidar_init == "constant_1m":
         lo, hi = 0.15, 1.2
-    radius = cfg.search_window_px * s[1] / FULL_WIDTH
+    radius = search_radius_px(cfg, run.zlow, s[1])
+    run.timings["search_radius_px"] = radius
     z_search, acc = plane_sweep(
         sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
         cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,

@@ -98,9 +98,16 @@ class ClassicConfig:
         the continuous refinement then starts at that level.
     search_candidates : int
         Number of depth hypotheses per pixel.
-    search_window_px : float
+    search_window_px : float or None
         Radius (full-resolution pixels) of the min/max filter of ``Z_lidar`` that
-        spans the hypothesis range.
+        spans the hypothesis range. ``None`` (default): derived from the data,
+        ``search_window_sigmas`` times the phone depth's own edge blur measured by
+        :func:`hndr_classic.lidar.edge_blur_sigma_px` (a pixel's true depth lies
+        within about three blur sigmas on its own side of an edge), or 2 depth-grid
+        pixels of blur when the depth has no measurable edge (then there is little
+        for the search to find).
+    search_window_sigmas : float
+        Multiple of the measured edge blur used for ``search_window_px = None``.
     search_margin_m : float
         Range widened by this much on each side (metres), plus 2 % of depth.
     search_frames : int
@@ -211,7 +218,8 @@ class ClassicConfig:
     search: bool = True
     search_max_width: int = 720
     search_candidates: int = 24
-    search_window_px: float = 72.0
+    search_window_px: float | None = None
+    search_window_sigmas: float = 3.0
     search_margin_m: float = 0.003
     search_frames: int = 12
     search_accept: float = 0.02
@@ -249,7 +257,7 @@ _CHOICES = {
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
-             "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma"}
+             "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
            "search_min_range_m", "pose_blur_px"}
@@ -275,6 +283,7 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "pose_sigma_rot_deg": 10.0, "pose_sigma_abs_mm": 100.0, "pose_sigma_rel": 1.0,
         "pose_robust_k": 1e6, "pose_iterations": 100, "pose_max_level_pixels": 1_000_000_000,
         "pose_refit_iterations": 1000, "pose_rounds": 20, "pose_blur_px": 20.0,
+        "search_window_sigmas": 100.0,
         "lidar_scale_sigma": 1.0}
 #: Most entries of ``iterations`` and largest entry.
 _MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
@@ -292,7 +301,7 @@ def _coerce(name: str, value, default):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name}: expected a number or null, got {value!r}")
         return float(value)
-    if name == "search_alpha":
+    if name in ("search_alpha", "search_window_px"):
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -352,6 +361,8 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
             raise ConfigError(f"{key}: must be a positive finite number, got {v}")
     for key in _NONNEG:
         v = getattr(cfg, key)
+        if v is None and key == "search_window_px":
+            continue
         if not (v >= 0 and v != float("inf")):
             raise ConfigError(f"{key}: must be a finite number >= 0, got {v}")
     for key, lo in _MIN_INT.items():

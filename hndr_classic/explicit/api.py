@@ -183,6 +183,16 @@ class _Run:
     #: hypotheses are photometric depths found under the stored poses, so they
     #: scale with it.
     search_scale: float = 1.0
+    #: The search was repeated under refined poses on a finer level than the
+    #: current one: the next level takes its winners as its starting depth there.
+    reseed_pending: bool = False
+
+    def search_accepted_on(self, lv: int) -> np.ndarray:
+        """The search's accepted pixels on level ``lv`` (bool)."""
+        assert self.search_accepted is not None
+        if lv == self.search_lv:
+            return self.search_accepted
+        return _resize(self.search_accepted.astype(np.float32), self.plan.shapes[lv]) > 0.5
 
     def search_depth(self, lv: int) -> np.ndarray | None:
         """``Z_s`` on level ``lv`` (its photometric pixels rescaled by the gauge)."""
@@ -262,7 +272,8 @@ def _total_work(plan: _Plan) -> int:
             total += cfg.pose_rounds * (cfg.pose_iterations + 1 + cfg.pose_refit_iterations
                                         + 1) * len(plan.level_idx[lv])
     if cfg.search and cfg.use_offsets:
-        total += (cfg.search_candidates + 1) * min(cfg.search_frames, len(plan.qry))
+        searches = 2 if (cfg.refine_poses and cfg.pose_research) else 1
+        total += searches * (cfg.search_candidates + 1) * min(cfg.search_frames, len(plan.qry))
     return total
 
 
@@ -419,8 +430,9 @@ def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
         cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
         cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
         lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1))
-    run.timings["search_seconds"] = time.perf_counter() - t0
+    run.timings["search_seconds"] = run.timings.get("search_seconds", 0.0) + time.perf_counter() - t0
     run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
+    run.search_scale = 1.0  # these winners are found under the current poses
     return z_search, search_lv, float(acc.mean())
 
 
@@ -464,6 +476,24 @@ def _level_start(run: _Run, lv: int, state, z_search, search_lv, z_lidar):
     return state, target, init_c
 
 
+def _reseed(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> LevelState:
+    """Take the (repeated) search's winners as the depth where it accepted one.
+
+    The refinement moves depth by at most ``max_step_px`` per step, so a winner
+    centimetres away (a depth edge the first search, under the stored poses, placed
+    wrongly) is set directly, as on the first level, with ``c = 1`` there.
+    """
+    cfg = run.cfg
+    base = run.search_depth(lv)
+    assert base is not None
+    acc = run.search_accepted_on(lv)
+    z = np.where(acc, base, state.depth())
+    c = np.where(acc, 1.0, state.c) if (cfg.update_confidence and cfg.use_offsets) else state.c
+    if cfg.lidar_target == "search":
+        problem.z_lidar = base
+    return LevelState(dz=(z - base) / c, c=c, base=base, c0=state.c0)
+
+
 def _level_loop(run: _Run, z_search, search_lv):
     """Coarse-to-fine depth (and pose) refinement (stage 4)."""
     cfg, plan = run.cfg, run.plan
@@ -475,6 +505,9 @@ def _level_loop(run: _Run, z_search, search_lv):
         wts = _level_weights(cfg, problem)
         state, problem.z_lidar, init_c = _level_start(run, lv, state, z_search, search_lv,
                                                       z_lidar)
+        if run.reseed_pending:
+            state = _reseed(run, problem, lv, state)
+            run.reseed_pending = False
         idx = plan.level_idx[lv]
         state, _, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
                                     frames=[problem.frames[k] for k in idx], bar=run.bar,
@@ -489,6 +522,18 @@ def _level_loop(run: _Run, z_search, search_lv):
                                             level=lv, frames=[problem.frames[k] for k in idx],
                                             bar=run.bar, log=log)
                 state = _gauge(run, problem, lv, state)
+            if cfg.pose_research and run.z_search is not None:
+                # the plane sweep again, under the refined poses: per-frame pose
+                # error misregisters the sweep's frames at depth edges
+                _search(run)
+                if run.search_lv == lv:
+                    state = _reseed(run, problem, lv, state)
+                    state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
+                                                level=lv,
+                                                frames=[problem.frames[k] for k in idx],
+                                                bar=run.bar, log=log)
+                else:
+                    run.reseed_pending = True
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
         logs.append(log)

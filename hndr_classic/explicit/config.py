@@ -186,6 +186,11 @@ class ClassicConfig:
         against the pixel-locking bias of bilinear registration (0 = off).
     pose_refit_iterations : int
         Gauss-Newton depth iterations after each level's pose step.
+    pose_research : bool
+        Repeat the plane sweep under the refined poses (after the pose level) and
+        restart the depth from its winners where it accepts one: the first sweep
+        ran under the stored poses, whose per-frame error misregisters its frames
+        at depth edges (at 960x720, 0.15 mm is ~0.25 px).
     lidar_scale_sigma : float
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
@@ -243,6 +248,7 @@ class ClassicConfig:
     pose_refit_iterations: int = 2
     pose_rounds: int = 2
     pose_blur_px: float = 2.0
+    pose_research: bool = True
     lidar_scale_sigma: float = 0.01
 
     def to_dict(self) -> dict:

@@ -272,18 +272,39 @@ class LevelProblem:
         dnorm : (H, W) float32  ``|dx_q/dz|``
         """
         img = self.get_image(fg.index) if image is None else image
-        Hq, Wq = img.shape
         uq, vq, du, dv, front = fg.warp(z, self.rays(fg))
-        m = front & (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
-        if self.exact_sampling:
-            W, gu, gv = bilinear_exact_grad(img, uq, vq)
-        else:
-            W, gu, gv = remap_grad(img, uq, vq)
-        mf = m.astype(np.float32)
-        e = (W - self.I_ref) * mf
+        e, gu, gv, mf = self.sampled_residual(img, uq, vq, front)
         j = (gu * du + gv * dv) * mf
         dnorm = np.sqrt(du * du + dv * dv)
         return e, j, mf, dnorm
+
+    def sampled_residual(self, img: np.ndarray, uq: np.ndarray, vq: np.ndarray,
+                         front: np.ndarray):
+        """Sample a query image at warped coordinates; residual against ``I_ref``.
+
+        Parameters
+        ----------
+        img : (Hq, Wq) float32 array
+        uq, vq : (H, W) float32 arrays
+            Query pixel of every reference pixel.
+        front : (H, W) bool array
+            In front of the query camera.
+
+        Returns
+        -------
+        e : (H, W) float32   ``I_q(x_q) - I_r`` (0 where invalid)
+        gu, gv : (H, W) float32   ``dI_q/du``, ``dI_q/dv`` of the interpolant at ``x_q``
+        mf : (H, W) float32   1 where ``x_q`` is finite and inside the query image
+        """
+        Hq, Wq = img.shape
+        m = front & np.isfinite(uq) & np.isfinite(vq)
+        m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+        if self.exact_sampling:
+            val, gu, gv = bilinear_exact_grad(img, uq, vq)
+        else:
+            val, gu, gv = remap_grad(img, uq, vq)
+        mf = m.astype(np.float32)
+        return (val - self.I_ref) * mf, gu, gv, mf
 
     def data_terms(self, z: np.ndarray, frames=None, progress=None) -> DataTerms:
         """Stream the query frames once and aggregate the data term at depth ``z``.

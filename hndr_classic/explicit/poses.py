@@ -51,8 +51,6 @@ import numpy as np
 from hndr_classic.explicit.model import (
     FrameGeometry,
     LevelProblem,
-    bilinear_exact_grad,
-    remap_grad,
     robust_rho,
     robust_weight,
 )
@@ -302,7 +300,6 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     PoseNormalEquations
     """
     img = problem.get_image(fg.index) if image is None else image
-    Hq, Wq = img.shape
     z = np.asarray(z, np.float32)
     # fresh rays, not the problem's cache: they change with every rotation step
     a0, a1, a2 = fg.rays(problem.shape)
@@ -311,16 +308,7 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     front = h2 > 1e-6
     inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
     uq, vq = h0 * inv, h1 * inv
-    m = front & np.isfinite(uq) & np.isfinite(vq)
-    m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
-    uq = np.where(m, uq, np.float32(0.0))
-    vq = np.where(m, vq, np.float32(0.0))
-    if problem.exact_sampling:
-        val, gu, gv = bilinear_exact_grad(img, uq, vq)
-    else:
-        val, gu, gv = remap_grad(img, uq, vq)
-    mf = m.astype(np.float32)
-    e = (val - problem.I_ref) * mf
+    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
     du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     C = problem._G(e * e)
@@ -452,8 +440,9 @@ def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.nda
               lidar_sigma: float, path_sigma: float) -> float:
     """Divide every translation by the combined scale; returns the factor ``g``.
 
-    The caller divides the depth by the same ``g`` (images are unchanged: a pinhole
-    camera sees ``(g z, g t)`` exactly as ``(z, t)``).
+    The caller divides the photometric share of the depth by the same ``g``
+    (images are unchanged: a pinhole camera sees ``(g z, g t)`` exactly as
+    ``(z, t)``; the LiDAR-following pixels stay where the LiDAR term holds them).
     """
     s_l = lidar_scale(z, z_lidar, weight)
     s_p = poses.path_scale()

@@ -165,6 +165,36 @@ def window_offsets(patch_size: int, width: int, device=None) -> torch.Tensor:
     return (d[:, None] * width + d[None, :]).reshape(-1)
 
 
+def _clamped_window(u: torch.Tensor, v: torch.Tensor, shape: tuple[int, int], patch_size: int,
+                    win_offsets: torch.Tensor | None = None):
+    """The ``(K+1)^2`` pixel window of each patch, its centre clamped inside.
+
+    Returns
+    -------
+    valid : (M,) bool tensor
+        The whole ``K x K`` patch lies inside ``[0, W-1] x [0, H-1]``.
+    uc, vc : (M,) tensors
+        Centres (non-finite -> 0) clamped so that the patch is inside.
+    u0, v0 : (M,) tensors
+        Integer part of the clamped centres (no gradient).
+    idx : (M * (K+1)^2,) int64 tensor
+        Flat indices of every patch's window, row-major.
+    """
+    H, W = shape
+    r = (patch_size - 1) // 2
+    valid = (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)
+    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, W - 1 - r)
+    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, H - 1 - r)
+    with torch.no_grad():
+        u0 = torch.floor(uc).clamp_(max=W - 2 - r)
+        v0 = torch.floor(vc).clamp_(max=H - 2 - r)
+        base = (v0.long() - r) * W + (u0.long() - r)
+        if win_offsets is None:
+            win_offsets = window_offsets(patch_size, W, u.device)
+        idx = (base[:, None] + win_offsets[None, :]).reshape(-1)
+    return valid, uc, vc, u0, v0, idx
+
+
 def sample_patches_window(image_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
                           v: torch.Tensor, patch_size: int,
                           win_offsets: torch.Tensor | None = None,
@@ -197,19 +227,8 @@ def sample_patches_window(image_flat: torch.Tensor, shape: tuple[int, int], u: t
     valid : (M,) bool tensor
         The whole patch lies inside ``[0, W-1] x [0, H-1]``.
     """
-    H, W = shape
     K = patch_size
-    r = (K - 1) // 2
-    valid = (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)
-    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, W - 1 - r)
-    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, H - 1 - r)
-    with torch.no_grad():
-        u0 = torch.floor(uc).clamp_(max=W - 2 - r)
-        v0 = torch.floor(vc).clamp_(max=H - 2 - r)
-        base = (v0.long() - r) * W + (u0.long() - r)
-        if win_offsets is None:
-            win_offsets = window_offsets(K, W, u.device)
-        idx = (base[:, None] + win_offsets[None, :]).reshape(-1)
+    valid, uc, vc, u0, v0, idx = _clamped_window(u, v, shape, K, win_offsets)
     M = u.shape[0]
     C = image_flat.shape[1]
     win = image_flat.index_select(0, idx).to(u.dtype).view(M, K + 1, K + 1, C)
@@ -329,17 +348,8 @@ def gaussian_patch_mean(map_flat: torch.Tensor, shape: tuple[int, int], u: torch
     -------
     mean : (M,) tensor
     """
-    H, W = shape
     K = g1.shape[0]
-    r = (K - 1) // 2
-    valid = (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)
-    uc = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, W - 1 - r)
-    vc = torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).clamp(r, H - 1 - r)
-    with torch.no_grad():
-        u0 = torch.floor(uc).clamp_(max=W - 2 - r)
-        v0 = torch.floor(vc).clamp_(max=H - 2 - r)
-        base = (v0.long() - r) * W + (u0.long() - r)
-        idx = (base[:, None] + window_offsets(K, W, u.device)[None, :]).reshape(-1)
+    valid, uc, vc, u0, v0, idx = _clamped_window(u, v, shape, K)
     M = u.shape[0]
     win = map_flat.index_select(0, idx).view(M, K + 1, K + 1).to(u.dtype)
     g = g1.to(u.dtype)

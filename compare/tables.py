@@ -133,27 +133,9 @@ def gt_table(results: dict) -> list[str]:
                        coverage_key="gt_coverage")
 
 
-def coverage_table(results: dict) -> list[str]:
-    """Per scene and method: ``PE coverage / GT coverage`` in percent (markdown lines)."""
-    methods = methods_in(results)
-    lines = ["| scene | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-    for bundle in results.get("main", {}):
-        cells = []
-        for m in methods:
-            r = main_record(results, bundle, m)
-            if r is None or r.get("status") != OK:
-                cells.append(_status_cell(r) or MISSING)
-                continue
-            parts = [f"{100 * r[k]:.1f} %" if r.get(k) is not None else MISSING
-                     for k in ("pe_coverage", "gt_coverage")]
-            flag = f" {FLAG}" if (low_coverage(r, "pe_coverage") is not None
-                                 or low_coverage(r, "gt_coverage") is not None) else ""
-            cells.append(" / ".join(parts) + flag)
-        lines.append(f"| {bundle} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def runtime_table(results: dict) -> list[str]:
+def _scene_table(results: dict, cell) -> list[str]:
+    """One row per scene, one column per method: ``cell(record)`` for a finished
+    run, the run's status (or a dash) otherwise (markdown lines)."""
     methods = methods_in(results)
     lines = ["| scene | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for bundle in results.get("main", {}):
@@ -163,9 +145,28 @@ def runtime_table(results: dict) -> list[str]:
             if r is None or r.get("status") != OK:
                 cells.append(_status_cell(r) or MISSING)
             else:
-                cells.append(f"{_fmt(r['runtime_s'])} s / {r['peak_rss_mb']:.0f} MB")
+                cells.append(cell(r))
         lines.append(f"| {bundle} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _coverage_cell(r: dict) -> str:
+    parts = [f"{100 * r[k]:.1f} %" if r.get(k) is not None else MISSING
+             for k in ("pe_coverage", "gt_coverage")]
+    flag = f" {FLAG}" if (low_coverage(r, "pe_coverage") is not None
+                         or low_coverage(r, "gt_coverage") is not None) else ""
+    return " / ".join(parts) + flag
+
+
+def coverage_table(results: dict) -> list[str]:
+    """Per scene and method: ``PE coverage / GT coverage`` in percent (markdown lines)."""
+    return _scene_table(results, _coverage_cell)
+
+
+def runtime_table(results: dict) -> list[str]:
+    """Per scene and method: runtime and peak RSS (markdown lines)."""
+    return _scene_table(results,
+                        lambda r: f"{_fmt(r['runtime_s'])} s / {r['peak_rss_mb']:.0f} MB")
 
 
 def ablation_rows(results: dict, name: str) -> list[dict]:

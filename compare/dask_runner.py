@@ -30,7 +30,6 @@ import os
 import subprocess
 import sys
 import time
-import traceback
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -116,18 +115,11 @@ def run_job_process(job_dict: dict, out_npz: str, log_path: str,
 
 def _job_main(job_json: str, out_npz: str, rec_path: str) -> int:
     """Entry point of the job process: run, write the record atomically."""
-    from compare.harness import FAILED as FAILED_, _die_with_parent, execute_job
+    from compare.harness import _die_with_parent, job_record
 
     _die_with_parent()  # a killed worker must not leave its solver running
     job = job_from_dict(json.loads(job_json))
-    try:
-        rec = execute_job(job, out_npz, show_progress=False)
-    except HndrError as exc:
-        rec = {"status": FAILED_, "error": str(exc)}
-    except Exception as exc:  # noqa: BLE001 - reported in the record, never lost
-        rec = {"status": FAILED_, "error": f"{type(exc).__name__}: {exc}",
-               "traceback": traceback.format_exc(limit=8)}
-    write_json(rec_path, rec)
+    write_json(rec_path, job_record(job, out_npz, catch=Exception))
     return 0
 
 

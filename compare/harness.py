@@ -297,16 +297,22 @@ def _die_with_parent() -> None:
         pass
 
 
+def job_record(job: Job, out_npz: str, show_progress: bool = False,
+               catch: type[BaseException] = BaseException) -> dict:
+    """Run a job and return its record; a failure (any ``catch``) becomes a failed
+    record with the reason (and a traceback for anything but an ``HndrError``)."""
+    try:
+        return execute_job(job, out_npz, show_progress=show_progress)
+    except HndrError as exc:
+        return {"status": FAILED, "error": str(exc)}
+    except catch as exc:  # noqa: BLE001 - reported in the record, never lost
+        return {"status": FAILED, "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(limit=8)}
+
+
 def _child_main(job: Job, out_npz: str, conn, show_progress: bool = False) -> None:
     _die_with_parent()
-    try:
-        rec = execute_job(job, out_npz, show_progress=show_progress)
-    except HndrError as exc:
-        rec = {"status": FAILED, "error": str(exc)}
-    except BaseException as exc:  # noqa: BLE001 - reported to the parent, never lost
-        rec = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}",
-               "traceback": traceback.format_exc(limit=8)}
-    conn.send(rec)
+    conn.send(job_record(job, out_npz, show_progress=show_progress))
     conn.close()
 
 

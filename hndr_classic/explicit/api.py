@@ -403,11 +403,12 @@ def search_radius_px(cfg: ClassicConfig, zlow: np.ndarray, level_width: int) -> 
     return cfg.search_window_sigmas * sigma * level_width / zlow.shape[1]
 
 
-def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
-    """The plane sweep (stage 3): ``(Z_s, its level, accepted fraction)``."""
+def _search(run: _Run) -> float:
+    """The plane sweep (stage 3), into ``run.z_search`` / ``search_lv`` /
+    ``search_accepted``; returns the accepted fraction."""
     cfg, plan = run.cfg, run.plan
     if not (cfg.search and cfg.use_offsets):
-        return None, None, 0.0
+        return 0.0
     # the search runs first, on the finest level at most search_max_width wide:
     # the parallax of a depth edge is largest there, and the coarse levels
     # then start from a baseline whose edges are already sharp
@@ -433,7 +434,7 @@ def _search(run: _Run) -> tuple[np.ndarray | None, int | None, float]:
     run.timings["search_seconds"] = run.timings.get("search_seconds", 0.0) + time.perf_counter() - t0
     run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
     run.search_scale = 1.0  # these winners are found under the current poses
-    return z_search, search_lv, float(acc.mean())
+    return float(acc.mean())
 
 
 def _level_weights(cfg: ClassicConfig, problem: LevelProblem) -> LevelWeights:
@@ -448,22 +449,22 @@ def _level_weights(cfg: ClassicConfig, problem: LevelProblem) -> LevelWeights:
     )
 
 
-def _level_start(run: _Run, lv: int, state, z_search, search_lv, z_lidar):
+def _level_start(run: _Run, lv: int, state, z_lidar):
     """Baseline, LiDAR target and initial state of level ``lv``."""
     cfg = run.cfg
     s = run.plan.shapes[lv]
     if not cfg.use_offsets:
         base = (np.full(s, float(np.median(z_lidar))) if state is None
                 else _resize(state.base, s))
-    elif z_search is not None:
+    elif run.z_search is not None:
         # offsets are relative to the search-corrected baseline: smoothing
         # offsets to the blurred Z_avg would spread its edge blur sideways
         zs = run.search_depth(lv)
-        assert zs is not None  # _search set it along with z_search
+        assert zs is not None  # _search set it along with run.z_search
         base = zs
     else:
         base = z_lidar.copy()
-    target = base if (z_search is not None and cfg.lidar_target == "search") else z_lidar
+    target = base if (run.z_search is not None and cfg.lidar_target == "search") else z_lidar
     update_c = cfg.update_confidence and cfg.use_offsets
     init_c = None
     if state is None:
@@ -494,7 +495,7 @@ def _reseed(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Lev
     return LevelState(dz=(z - base) / c, c=c, base=base, c0=state.c0)
 
 
-def _level_loop(run: _Run, z_search, search_lv):
+def _level_loop(run: _Run):
     """Coarse-to-fine depth (and pose) refinement (stage 4)."""
     cfg, plan = run.cfg, run.plan
     logs: list[LevelLog] = []
@@ -503,8 +504,7 @@ def _level_loop(run: _Run, z_search, search_lv):
         z_lidar = run.z_lidar(lv)
         problem = run.problem(lv, z_lidar)
         wts = _level_weights(cfg, problem)
-        state, problem.z_lidar, init_c = _level_start(run, lv, state, z_search, search_lv,
-                                                      z_lidar)
+        state, problem.z_lidar, init_c = _level_start(run, lv, state, z_lidar)
         if run.reseed_pending:
             state = _reseed(run, problem, lv, state)
             run.reseed_pending = False
@@ -563,6 +563,8 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
         "poses_refined": bool(cfg.refine_poses),
         "pose_rounds": run.pose_log,
         "pose_scale_history": run.poses.scale_history,
+        "pose_steps_accepted": sum(fp.steps for fp in run.poses.frames.values()),
+        "pose_steps_rejected": sum(fp.rejected for fp in run.poses.frames.values()),
         **{k: v for k, v in run.timings.items() if k != "search_seconds"},
     }
     out_cfg = cfg.to_dict()
@@ -597,7 +599,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     plan = _plan(bundle, request)
     t_start = time.perf_counter()
     run = _load(bundle, plan, request)
-    z_search, search_lv, accepted = _search(run)
-    state, logs = _level_loop(run, z_search, search_lv)
+    accepted = _search(run)
+    state, logs = _level_loop(run)
     run.bar.close()
     return _output(run, state, logs, accepted, t_start)

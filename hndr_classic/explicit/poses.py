@@ -180,19 +180,20 @@ class PoseSet:
     def geometries(self, indices, level: int) -> list[FrameGeometry]:
         return [self.geometry(i, level) for i in indices]
 
-    def scale_translations(self, factor: float) -> None:
+    def scale_translations(self, factor: float, move_prior: bool = True) -> None:
+        """Multiply every current translation by ``factor`` (and, for the scale
+        gauge, the prior's centre with it)."""
         for fp in self.frames.values():
             fp.T = fp.T.copy()
             fp.T[:3, 3] *= factor
-            fp.prior_scale *= factor
+            if move_prior:
+                fp.prior_scale *= factor
 
     def renormalise_path_scale(self, target: float) -> None:
         """Scale the current translations so that :meth:`path_scale` is ``target``."""
         now = self.path_scale()
         if now > 0 and target > 0:
-            for fp in self.frames.values():
-                fp.T = fp.T.copy()
-                fp.T[:3, 3] *= target / now
+            self.scale_translations(target / now, move_prior=False)
 
     def path_scale(self) -> float:
         """Least-squares ratio of the current to the stored translations."""

@@ -120,3 +120,127 @@ def depth_metrics(
         "gt_coverage": float(hit.mean()),
         "gt_mae_mm_covered": float(ae[hit].mean()) if hit.any() else float("nan"),
     }
+
+
+#: Half-width of the "near a depth edge" band of the uncertainty metrics, in pixels
+#: of a 360-pixel-wide image (scaled with the width): 12 px at 480x360.
+UNC_EDGE_RADIUS_PX_AT_360 = 12
+#: Relative jump between 4-neighbours of the true depth that marks a depth edge.
+UNC_EDGE_REL_JUMP = 0.01
+#: Fractions of pixels removed along the sparsification curve.
+SPARSIFICATION_STEPS = np.linspace(0.0, 0.95, 20)
+
+
+def near_depth_edge(gt_depth: np.ndarray, radius: int | None = None,
+                    rel_jump: float = UNC_EDGE_REL_JUMP) -> np.ndarray:
+    """Pixels within ``radius`` of a jump of the true depth (relative, 4-neighbours).
+
+    Parameters
+    ----------
+    gt_depth : (H, W) array
+        Metres.
+    radius : int, optional
+        Pixels; default 12 px at 360 px width, scaled with the width.
+
+    Returns
+    -------
+    near : (H, W) bool array
+    """
+    from scipy import ndimage
+
+    d = np.asarray(gt_depth, np.float64)
+    if radius is None:
+        radius = max(1, int(round(UNC_EDGE_RADIUS_PX_AT_360 * d.shape[1] / 360)))
+    jump = np.zeros(d.shape, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dv = np.abs(np.diff(d, axis=0)) / np.minimum(d[1:], d[:-1])
+        du = np.abs(np.diff(d, axis=1)) / np.minimum(d[:, 1:], d[:, :-1])
+    jump[1:] |= dv > rel_jump
+    jump[:-1] |= dv > rel_jump
+    jump[:, 1:] |= du > rel_jump
+    jump[:, :-1] |= du > rel_jump
+    if not jump.any():
+        return jump
+    return ndimage.distance_transform_edt(~jump) <= radius
+
+
+def sparsification(abs_err: np.ndarray, order_key: np.ndarray,
+                   steps: np.ndarray = SPARSIFICATION_STEPS) -> np.ndarray:
+    """MAE of the pixels kept after removing the fraction ``steps`` with the largest key.
+
+    Parameters
+    ----------
+    abs_err, order_key : (n,) arrays
+    steps : (m,) array in [0, 1)
+
+    Returns
+    -------
+    mae : (m,) float64 array
+    """
+    order = np.argsort(-np.asarray(order_key, np.float64), kind="stable")
+    e = np.asarray(abs_err, np.float64)[order]
+    n = e.size
+    # suffix sums: the MAE of everything after the first k removed
+    tail = np.cumsum(e[::-1])[::-1]
+    out = np.empty(len(steps))
+    for i, f in enumerate(steps):
+        k = min(int(np.floor(f * n)), n - 1)
+        out[i] = tail[k] / (n - k)
+    return out
+
+
+def uncertainty_metrics(depth: np.ndarray, depth_std: np.ndarray, gt_depth: np.ndarray,
+                        mask: np.ndarray | None = None) -> dict:
+    """Calibration and sharpness of a per-pixel depth standard deviation.
+
+    Over the pixels of ``mask`` (default :func:`evaluation_mask`) where both the
+    depth and ``depth_std`` are defined (finite, depth > 0, std > 0).
+
+    Returns
+    -------
+    metrics : dict
+        ``gt_within_{1,2,3}sigma`` (fraction with ``|z - z_gt| <= k sigma``), the same
+        ``_near_edge`` / ``_elsewhere`` (within :func:`near_depth_edge` or not),
+        ``gt_nll`` (mean Gaussian negative log-likelihood of the truth, metres:
+        ``log(sigma) + 0.5 log(2 pi) + err^2 / (2 sigma^2)``), ``gt_ause_mm`` (area
+        between the sparsification curve by ``sigma`` and the oracle's, by the error
+        itself, over the removed fraction 0..0.95, mm), ``gt_mae_drop20_pct``
+        (relative MAE reduction after removing the 20 % largest sigma),
+        ``sparsification_mae_mm`` / ``sparsification_oracle_mm`` (the curves at
+        ``sparsification_fractions``), ``unc_pixels``, ``unc_near_edge_fraction``,
+        ``gt_median_sigma_mm``.
+    """
+    depth = np.asarray(depth, np.float64)
+    sig = np.asarray(depth_std, np.float64)
+    gt = np.asarray(gt_depth, np.float64)
+    if sig.shape != depth.shape or gt.shape != depth.shape:
+        raise HndrError(f"depth_std: shape {sig.shape} != depth shape {depth.shape} "
+                        f"or gt_depth shape {gt.shape}")
+    if mask is None:
+        mask = evaluation_mask(gt)
+    with np.errstate(invalid="ignore"):
+        ok = mask & np.isfinite(gt) & np.isfinite(depth) & (depth > 0) & np.isfinite(sig) & (sig > 0)
+    if not ok.any():
+        raise HndrError("depth_std: no pixel with a defined depth and std inside the evaluation range")
+    near = near_depth_edge(gt)
+    err = np.abs(depth - gt)
+    out: dict = {}
+    for name, sel in (("", ok), ("_near_edge", ok & near), ("_elsewhere", ok & ~near)):
+        for k in (1, 2, 3):
+            out[f"gt_within_{k}sigma{name}"] = (float(np.mean(err[sel] <= k * sig[sel]))
+                                                if sel.any() else float("nan"))
+    e, s = err[ok], sig[ok]
+    out["gt_nll"] = float(np.mean(np.log(s) + 0.5 * np.log(2 * np.pi) + 0.5 * (e / s) ** 2))
+    curve = sparsification(e * 1000.0, s)
+    oracle = sparsification(e * 1000.0, e)
+    steps = SPARSIFICATION_STEPS
+    out["gt_ause_mm"] = float(np.trapezoid(curve - oracle, steps))
+    i20 = int(np.argmin(np.abs(steps - 0.2)))
+    out["gt_mae_drop20_pct"] = float(100.0 * (1.0 - curve[i20] / curve[0]))
+    out["gt_median_sigma_mm"] = float(np.median(s) * 1000.0)
+    out["unc_pixels"] = int(ok.sum())
+    out["unc_near_edge_fraction"] = float(np.mean(near[ok]))
+    out["sparsification_fractions"] = [float(f) for f in steps]
+    out["sparsification_mae_mm"] = [float(v) for v in curve]
+    out["sparsification_oracle_mm"] = [float(v) for v in oracle]
+    return out

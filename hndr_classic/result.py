@@ -78,6 +78,9 @@ class DepthResult:
         frame 0's camera frame into frame ``i``'s; entry 0 the identity): refined
         where the method refined them, the stored ones otherwise. ``None`` lets
         the caller fill in the bundle's stored poses.
+    depth_std : (H, W) float32 array or None
+        Posterior standard deviation of ``depth`` per pixel, metres (finite,
+        >= 0), where the method estimates one (``classic``); ``None`` otherwise.
     """
 
     depth: np.ndarray
@@ -87,6 +90,7 @@ class DepthResult:
     config: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
     T_qry_from_ref: np.ndarray | None = None
+    depth_std: np.ndarray | None = None
 
     def __post_init__(self):
         self.depth = np.asarray(self.depth, dtype=np.float32)
@@ -102,6 +106,31 @@ class DepthResult:
             self.T_qry_from_ref = self.extras.pop("T_qry_from_ref")
         if self.T_qry_from_ref is not None:
             self.T_qry_from_ref = check_relative_poses(self.T_qry_from_ref)
+        if self.depth_std is not None:
+            self.depth_std = check_depth_std(self.depth_std, self.depth.shape)
+
+
+def check_depth_std(depth_std, shape) -> np.ndarray:
+    """Validate ``depth_std``: a finite, non-negative float (H, W) array of ``shape``.
+
+    Returns
+    -------
+    depth_std : (H, W) float32 array
+
+    Raises
+    ------
+    HndrError
+        Naming the key and the problem.
+    """
+    s = np.asarray(depth_std)
+    if s.dtype.kind != "f" or s.shape != tuple(shape):
+        raise HndrError(f"depth_std: expected a float array of shape {tuple(shape)}, "
+                        f"got {s.dtype} {s.shape}")
+    if not np.isfinite(s).all():
+        raise HndrError("depth_std: contains NaN or inf")
+    if (s < 0).any():
+        raise HndrError("depth_std: contains negative values")
+    return s.astype(np.float32)
 
 
 def check_relative_poses(T_qry_from_ref) -> np.ndarray:
@@ -142,7 +171,34 @@ def save_result(path, result: DepthResult) -> None:
         config=np.array(json.dumps(result.config, default=str)),
         **({} if result.T_qry_from_ref is None
            else {"T_qry_from_ref": np.asarray(result.T_qry_from_ref, np.float64)}),
+        **({} if result.depth_std is None
+           else {"depth_std": check_depth_std(result.depth_std, result.depth.shape)}),
     )
+
+
+def load_depth_std(path, shape=None) -> np.ndarray | None:
+    """``depth_std`` of a ``refine`` output ``.npz`` (``None`` if it has none, or for
+    a ``.npy`` depth map), validated against ``shape`` (default: the file's depth).
+
+    Returns
+    -------
+    depth_std : (H, W) float32 array or None
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError:
+        return None
+    if magic not in (b"PK\x03\x04", b"PK\x05\x06"):
+        return None
+    with NpzReader(path) as r:
+        if "depth_std" not in r:
+            return None
+        s = r.array("depth_std")
+        if shape is None:
+            shape = r.array("depth").shape if "depth" in r else s.shape
+    return check_depth_std(s, shape)
 
 
 def load_result_poses(path) -> np.ndarray | None:

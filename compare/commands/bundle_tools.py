@@ -13,10 +13,11 @@ from hndr_classic.bundle import load_bundle
 from hndr_classic.errors import HndrError
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
-from hndr_classic.metrics import depth_metrics
+from hndr_classic.metrics import depth_metrics, uncertainty_metrics
 from hndr_classic.photometric import photometric_error, resize_depth
 from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
-from hndr_classic.result import RefineRequest, load_depth_file, load_result_poses, save_result
+from hndr_classic.result import (RefineRequest, load_depth_file, load_depth_std, load_result_poses,
+                                 save_result)
 
 
 def inspect_bundle(bundle) -> dict:
@@ -67,7 +68,8 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
-def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False) -> dict:
+def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False,
+                   depth_std: np.ndarray | None = None) -> dict:
     """PE and (when the bundle has ``gt_depth``) ground-truth metrics of a depth map.
 
     A depth map of another size is bilinearly resized to the image first. Pixels the
@@ -76,10 +78,17 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     and GT figures cover every reference pixel / every valid ground-truth pixel, and
     a map with holes scores the baseline there. ``pe_coverage`` (fraction of
     reference pixels the map defines) and ``gt_coverage`` (fraction of valid
-    ground-truth pixels) say how much was the method's own.
+    ground-truth pixels) say how much was the method's own. With ``depth_std``
+    (same shape as ``depth``) and ground truth, also the uncertainty metrics of
+    :func:`~hndr_classic.metrics.uncertainty_metrics` (the sparsification curves
+    as lists).
     """
     from hndr_classic.lidar import z_avg
 
+    if depth_std is not None and bundle.gt_depth is not None:
+        if depth_std.shape != depth.shape:
+            raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
+        std_img = resize_depth(depth_std, bundle.image_shape)
     depth = resize_depth(depth, bundle.image_shape)
     with np.errstate(invalid="ignore"):
         defined = np.isfinite(depth) & (depth > 0)
@@ -90,6 +99,8 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
            "pe_samples": pe.n_samples, "pe_coverage": float(defined.mean())}
     if bundle.gt_depth is not None:
         out.update(depth_metrics(depth, bundle.gt_depth, fill=fill))
+        if depth_std is not None:
+            out.update(uncertainty_metrics(depth, std_img, bundle.gt_depth))
     return out
 
 
@@ -122,13 +133,17 @@ def evaluate_poses(bundle, T_qry_from_ref=None) -> dict:
 def _cmd_evaluate(args) -> int:
     bundle = load_bundle(args.bundle)
     depth = load_depth_file(args.depth)
+    depth_std = load_depth_std(args.depth, depth.shape)
     frames = parse_frame_spec(args.frames, bundle.num_frames)
-    result = evaluate_depth(bundle, depth, frames=frames, progress=not args.json)
+    result = evaluate_depth(bundle, depth, frames=frames, progress=not args.json,
+                            depth_std=depth_std)
     result.update(evaluate_poses(bundle, load_result_poses(args.depth)))
     if args.json:
         print(json.dumps(result))
     else:
         for k, v in result.items():
+            if isinstance(v, list):  # sparsification curves: --json has them in full
+                v = " ".join(f"{x:.3g}" for x in v)
             print(f"{k:>16}: {v:.6g}" if isinstance(v, float) else f"{k:>16}: {v}")
     return 0
 

@@ -186,6 +186,12 @@ class _Run:
     #: The search was repeated under refined poses on a finer level than the
     #: current one: the next level takes its winners as its starting depth there.
     reseed_pending: bool = False
+    #: The plane sweep's discrete-posterior moments (for ``depth_std``).
+    search_stats: dict | None = None
+    #: The last solved level: ``(problem, weights, data terms, frame count)``.
+    last_level: tuple | None = None
+    #: The finest solved level of at most ``uncertainty_max_pixels`` (same form).
+    unc_level: tuple | None = None
 
     def search_accepted_on(self, lv: int) -> np.ndarray:
         """The search's accepted pixels on level ``lv`` (bool)."""
@@ -426,11 +432,13 @@ def _search(run: _Run) -> float:
         lo, hi = 0.15, 1.2
     radius = search_radius_px(cfg, run.zlow, s[1])
     run.timings["search_radius_px"] = radius
+    run.search_stats = {} if cfg.uncertainty else None
     z_search, acc = plane_sweep(
         sp, z_lidar, sframes, cfg.search_candidates, radius, cfg.search_margin_m,
         cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
         cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
-        lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1))
+        lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1),
+        stats=run.search_stats)
     run.timings["search_seconds"] = run.timings.get("search_seconds", 0.0) + time.perf_counter() - t0
     run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
     run.search_scale = 1.0  # these winners are found under the current poses
@@ -509,7 +517,7 @@ def _level_loop(run: _Run):
             state = _reseed(run, problem, lv, state)
             run.reseed_pending = False
         idx = plan.level_idx[lv]
-        state, _, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
+        state, d, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
                                     frames=[problem.frames[k] for k in idx], bar=run.bar,
                                     init_c=init_c)
         if run.pose_level(lv):
@@ -518,7 +526,7 @@ def _level_loop(run: _Run):
             state = _gauge(run, problem, lv, state)
             for _ in range(cfg.pose_rounds):
                 _pose_round(run, problem, lv, state.depth().astype(np.float32), idx)
-                state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
+                state, d, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
                                             level=lv, frames=[problem.frames[k] for k in idx],
                                             bar=run.bar, log=log)
                 state = _gauge(run, problem, lv, state)
@@ -528,7 +536,7 @@ def _level_loop(run: _Run):
                 _search(run)
                 if run.search_lv == lv:
                     state = _reseed(run, problem, lv, state)
-                    state, _, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
+                    state, d, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
                                                 level=lv,
                                                 frames=[problem.frames[k] for k in idx],
                                                 bar=run.bar, log=log)
@@ -537,6 +545,9 @@ def _level_loop(run: _Run):
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
         logs.append(log)
+        run.last_level = (problem, wts, d, len(idx), state.c.copy())
+        if cfg.uncertainty and plan.shapes[lv][0] * plan.shapes[lv][1] <= cfg.uncertainty_max_pixels:
+            run.unc_level = run.last_level
     return state, logs
 
 
@@ -567,11 +578,66 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
         "pose_steps_rejected": sum(fp.rejected for fp in run.poses.frames.values()),
         **{k: v for k, v in run.timings.items() if k != "search_seconds"},
     }
+    depth_std = None
+    if cfg.uncertainty:
+        t0 = time.perf_counter()
+        unc = _uncertainty(run, state)
+        depth_std = unc.std.astype(np.float32)
+        extras.update(uncertainty_seconds=time.perf_counter() - t0,
+                      uncertainty_noise_var=unc.noise_var,
+                      uncertainty_log_scale_sigma=unc.log_scale_sigma)
     out_cfg = cfg.to_dict()
     out_cfg["frames_used"] = len(plan.qry)
     return DepthResult(depth, conf.astype(np.float32), "classic",
                        time.perf_counter() - t_start, config=out_cfg, extras=extras,
-                       T_qry_from_ref=T_all)
+                       T_qry_from_ref=T_all, depth_std=depth_std)
+
+
+def _uncertainty(run: _Run, state: LevelState):
+    """``depth_std`` of the finest level (:mod:`~.uncertainty`)."""
+    from hndr_classic.explicit import uncertainty as unc
+
+    cfg = run.cfg
+
+    def system(entry) -> unc.LevelSystem:
+        problem, wts, d, n_frames, c = entry
+        lv = run.plan.shapes.index(problem.shape)
+        frames = [problem.frames[k] for k in run.plan.level_idx[lv]]
+        z = state.depth() if problem.shape == state.c.shape else None
+        rho = unc.frame_residual_correlation(problem, z, frames) if z is not None else 0.0
+        return unc.LevelSystem(H=d.H, c=c, raw_energy=d.raw_energy, photo_mask=problem.mask,
+                               alpha=wts.alpha, area=problem.area, lam=wts.lam, wx=wts.wx,
+                               wy=wts.wy, n_frames=n_frames, rho=rho)
+
+    assert run.last_level is not None
+    fine = system(run.last_level)
+    coarse = None
+    if run.unc_level is not None and run.unc_level[0] is not run.last_level[0]:
+        coarse = system(run.unc_level)
+        coarse.rho = fine.rho  # measured where the final depth lives
+    lv = 0
+    z = state.depth()
+    tie = None
+    st = run.search_stats
+    if st and run.search_lv is not None:
+        shape = run.plan.shapes[lv]
+        if run.search_lv == lv:
+            m1, m2, active = st["m1"], st["m2"], st["active"]
+        else:
+            m1, m2 = _resize(st["m1"], shape), _resize(st["m2"], shape)
+            active = _resize(st["active"].astype(np.float32), shape) > 0.5
+        tie = (m1, m2, active, run.search_scale)
+    if cfg.refine_poses and run.poses.scale_history:
+        # each application of the gauge leaves the stored path this share of the scale
+        wl, wp = cfg.lidar_scale_sigma ** -2, cfg.pose_sigma_rel ** -2
+        path_weight = (wp / (wl + wp)) ** len(run.poses.scale_history)
+    else:
+        path_weight = 1.0
+    return unc.estimate_depth_uncertainty(
+        z=z, c0=state.c0, fine=fine, coarse=coarse, samples=cfg.uncertainty_samples,
+        tol=cfg.cg_tol, maxiter=cfg.cg_maxiter, z_lidar=run.z_lidar(lv),
+        lidar_cells=int(run.zlow.size), path_weight=path_weight, path_sigma=cfg.pose_sigma_rel,
+        lidar_calib_sigma=cfg.uncertainty_lidar_scale_sigma, tie=tie)
 
 
 def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:

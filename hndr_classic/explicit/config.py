@@ -195,6 +195,23 @@ class ClassicConfig:
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
         phone time-of-flight depth at tabletop range, not measured here).
+    uncertainty : bool
+        Compute ``depth_std``, the per-pixel posterior standard deviation of the
+        depth (``hndr_classic/explicit/uncertainty.py``; docs/explicit-solver.md,
+        "Uncertainty"). ``False`` skips it (the result has no ``depth_std``).
+    uncertainty_samples : int
+        Gaussian samples of the level posterior used to estimate the coupling part
+        of the diagonal of its inverse system matrix (one batched CG solve).
+    uncertainty_max_pixels : int
+        The samples are drawn on the finest level with at most this many pixels
+        (480x360), their coupling part upsampled to finer levels: on 1920x1440 they
+        would cost more than the solve.
+    uncertainty_lidar_scale_sigma : float
+        Relative error of the LiDAR's own global scale added to ``depth_std``
+        (depth-proportional). 0 by default: nothing in a bundle can measure it, so
+        ``depth_std`` covers the statistical error of pinning the scale to the
+        LiDAR and not a calibration error of the LiDAR; set it to the device's
+        accuracy class where one is known.
     """
 
     patch_size: int = 11
@@ -250,6 +267,10 @@ class ClassicConfig:
     pose_blur_px: float = 2.0
     pose_research: bool = True
     lidar_scale_sigma: float = 0.01
+    uncertainty: bool = True
+    uncertainty_samples: int = 16
+    uncertainty_max_pixels: int = 200_000
+    uncertainty_lidar_scale_sigma: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -266,12 +287,12 @@ _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
-           "search_min_range_m", "pose_blur_px"}
+           "search_min_range_m", "pose_blur_px", "uncertainty_lidar_scale_sigma"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
             "pose_max_level_pixels": 0, "pose_refit_iterations": 0,
-            "pose_rounds": 1}
+            "pose_rounds": 1, "uncertainty_samples": 1, "uncertainty_max_pixels": 64}
 
 #: Upper bounds: beyond them a value is a typo or an attack (iterations 1e9, a patch
 #: of 10^6 pixels, weights of 1e308), which would run for days or exhaust memory.
@@ -290,7 +311,9 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "pose_robust_k": 1e6, "pose_iterations": 100, "pose_max_level_pixels": 1_000_000_000,
         "pose_refit_iterations": 1000, "pose_rounds": 20, "pose_blur_px": 20.0,
         "search_window_sigmas": 100.0,
-        "lidar_scale_sigma": 1.0}
+        "lidar_scale_sigma": 1.0, "uncertainty_samples": 4096,
+        "uncertainty_max_pixels": 1_000_000_000,
+        "uncertainty_lidar_scale_sigma": 1.0}
 #: Most entries of ``iterations`` and largest entry.
 _MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
 

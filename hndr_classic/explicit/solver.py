@@ -307,7 +307,8 @@ def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterat
 # ------------------------------------------------------------------ search
 def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: int,
                 radius_px: float, margin_m: float, shift_px: int, accept: float,
-                min_range_m: float, alpha: float, lo=None, hi=None, progress=None):
+                min_range_m: float, alpha: float, lo=None, hi=None, progress=None,
+                stats: dict | None = None):
     """Per-pixel plane sweep between the local minimum and maximum of the LiDAR depth.
 
     Near a depth edge the blurred phone depth ``Z_l`` mixes foreground and
@@ -345,6 +346,11 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
         Search frames.
     progress : callable, optional
         Called once per frame.
+    stats : dict, optional
+        If given, receives ``m1``, ``m2`` (first and second moments of the
+        hypotheses' discrete posterior at temperature ``accept * s^2``,
+        :func:`~.uncertainty.hypothesis_moments`) and ``active`` (the pixels
+        whose window spans a depth edge), for ``depth_std``.
 
     Returns
     -------
@@ -403,4 +409,11 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     z_best = lo + (np.where(interior, kk, k) + off) * step
     accepted = ((base_cost - best) > accept * s2) & ((zmax - zmin) > min_range_m)
     z = np.where(accepted, z_best, z_lidar)
+    if stats is not None:
+        from hndr_classic.explicit.uncertainty import hypothesis_moments
+
+        # cost differences below the acceptance margin are what the sweep itself
+        # treats as indistinguishable: that margin is the posterior's temperature
+        m1, m2 = hypothesis_moments(cs, hyp[:n], max(accept * s2, 1e-12))
+        stats.update(m1=m1, m2=m2, active=(zmax - zmin) > min_range_m)
     return z, accepted

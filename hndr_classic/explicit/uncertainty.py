@@ -1,0 +1,419 @@
+"""Per-pixel posterior standard deviation of the explicit solver's depth.
+
+``depth_std`` (metres, on the finest level) is the square root of the sum of three
+variances (docs/explicit-solver.md, "Uncertainty"):
+
+* **photometric + coupling**: the Laplace approximation of the finest level's
+  objective, ``var(z) = c^2 tau diag(A^-1)``, where ``A`` is the Gauss-Newton
+  system of the ``dz`` step (diagonal data and LiDAR curvature plus the weighted
+  smoothness Laplacian) and ``tau = a sigma_e^2 / Q`` the temperature that turns
+  the objective into a negative log-likelihood (``sigma_e^2``: the residual
+  variance measured on the data, ``Q`` frames, ``a`` the pixel area). The
+  diagonal of ``A^-1`` is estimated by :func:`diag_inverse_rbmc`: Gaussian
+  samples drawn by solving ``A x = R^T n`` with the same conjugate-gradient
+  solver (``A = R^T R``), Rao-Blackwellised per pixel;
+* **global scale**: the depth scale pinned by the LiDAR is uncertain, a
+  depth-proportional term ``(sigma_log_s c0 z)^2`` (:func:`scale_log_sigma`);
+* **discrete search ties**: where the plane sweep's cost curve has two nearly
+  equal hypotheses, the second moment of its discrete posterior about the final
+  depth (:func:`hypothesis_moments`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+# ------------------------------------------------------------------ the system
+def difference_operator(wx: np.ndarray, wy: np.ndarray):
+    """Weighted first differences ``sqrt(w) B`` with ``B^T W B = L`` (:func:`~.solver.laplacian`).
+
+    Parameters
+    ----------
+    wx : (H, W-1) array
+    wy : (H-1, W) array
+
+    Returns
+    -------
+    Bw : (E, H*W) scipy.sparse.csr_matrix
+        One row per neighbour pair, ``sqrt(w_xy) (x_y - x_x)``.
+    """
+    H, W = wy.shape[0] + 1, wx.shape[1] + 1
+    idx = np.arange(H * W).reshape(H, W)
+    i = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
+    j = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+    s = np.sqrt(np.concatenate([wx.ravel(), wy.ravel()]))
+    e = np.arange(i.size)
+    rows = np.concatenate([e, e])
+    cols = np.concatenate([i, j])
+    vals = np.concatenate([-s, s])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(i.size, H * W))
+
+
+def pcg_jacobi_block(A, B: np.ndarray, tol: float, maxiter: int):
+    """Conjugate gradients with a Jacobi preconditioner, many right-hand sides at once.
+
+    The columns are independent CG runs sharing each sparse product ``A @ P``
+    (one pass over ``A`` for all columns). Stops when every column has
+    ``|r| <= tol |b|``.
+
+    Parameters
+    ----------
+    A : (n, n) sparse SPD matrix
+    B : (n, S) array
+
+    Returns
+    -------
+    X : (n, S) float64 array
+    iterations : int
+    """
+    inv_d = (1.0 / np.maximum(A.diagonal(), 1e-30))[:, None]
+    X = np.zeros_like(B, dtype=np.float64)
+    R = np.array(B, dtype=np.float64, copy=True)
+    bnorm = np.sqrt(np.add.reduce(R * R, axis=0))
+    Z = inv_d * R
+    P = Z.copy()
+    rz = np.add.reduce(R * Z, axis=0)
+    for k in range(maxiter):
+        rnorm = np.sqrt(np.add.reduce(R * R, axis=0))
+        if np.all(rnorm <= tol * bnorm):
+            return X, k
+        AP = A @ P
+        pap = np.add.reduce(P * AP, axis=0)
+        alpha = np.where(pap > 0, rz / np.where(pap > 0, pap, 1.0), 0.0)
+        X += alpha * P
+        R -= alpha * AP
+        Z = inv_d * R
+        rz_new = np.add.reduce(R * Z, axis=0)
+        beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
+        P *= beta
+        P += Z
+        rz = rz_new
+    return X, maxiter
+
+
+def diag_inverse_rbmc(diag: np.ndarray, lam: float, wx: np.ndarray, wy: np.ndarray,
+                      samples: int, tol: float, maxiter: int, seed: int = 0,
+                      split: bool = False):
+    """Diagonal of ``A^-1``, ``A = diag(d) + lam L``, by Rao-Blackwellised sampling.
+
+    ``A = R^T R`` with ``R = [diag(sqrt(d)); sqrt(lam W) B]``, so ``x = A^-1 R^T n``
+    with ``n ~ N(0, I)`` is a sample of ``N(0, A^-1)``, drawn with the solver's own
+    CG (no factorisation: the finest level has up to 2.8 M unknowns). Instead of
+    the sample variance (relative error ``sqrt(2 / S)``), each pixel uses the law
+    of total variance on its Gaussian conditional, ``x_i | x_-i ~ N(m_i, 1/A_ii)``::
+
+        [A^-1]_ii = 1 / A_ii + E[m_i^2],   m_i = x_i - (A x)_i / A_ii = x_i - (R^T n)_i / A_ii
+
+    (the "simple RBMC" estimator of Siden et al. 2018): the local part is exact and
+    only the coupling part is sampled, so weakly coupled pixels are exact and the
+    error elsewhere is that of the smaller, sampled share.
+
+    Parameters
+    ----------
+    diag : (H, W) array
+        The diagonal part ``d`` (> 0).
+    lam : float
+        Smoothness weight.
+    wx, wy : arrays
+        Edge weights (:func:`~.solver.edge_weights`).
+    samples : int
+        Number of samples ``S``.
+    tol, maxiter : float, int
+        CG stopping rule.
+    split : bool
+        Return the local and the coupling part separately.
+
+    Returns
+    -------
+    var : (H, W) float64 array
+        Estimate of ``diag(A^-1)`` (``split``: ``(1 / A_ii, E[m^2])``).
+    """
+    from hndr_classic.explicit.solver import laplacian
+
+    shape = diag.shape
+    d = np.asarray(diag, np.float64).ravel()
+    Bw = difference_operator(wx, wy)
+    A = (lam * laplacian(wx, wy) + sp.diags(d)).tocsr()
+    Aii = A.diagonal()
+    rng = np.random.default_rng(seed)
+    n0 = rng.standard_normal((d.size, samples))
+    n1 = rng.standard_normal((Bw.shape[0], samples))
+    rhs = np.sqrt(d)[:, None] * n0 + np.sqrt(lam) * (Bw.T @ n1)
+    X, _ = pcg_jacobi_block(A, rhs, tol, maxiter)
+    m = X - rhs / Aii[:, None]
+    local = (1.0 / Aii).reshape(shape)
+    coupled = np.mean(m * m, axis=1).reshape(shape)
+    return (local, coupled) if split else local + coupled
+
+
+def local_inverse_diag(diag: np.ndarray, lam: float, wx: np.ndarray, wy: np.ndarray):
+    """``1 / A_ii`` of ``A = diag(d) + lam L`` (the local part of :func:`diag_inverse_rbmc`)."""
+    deg = np.zeros(diag.shape)
+    deg[:, 1:] += wx
+    deg[:, :-1] += wx
+    deg[1:] += wy
+    deg[:-1] += wy
+    return 1.0 / (np.asarray(diag, np.float64) + lam * deg)
+
+
+# ------------------------------------------------------------------ the scale
+def scale_log_sigma(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray, n_cells: float,
+                    path_weight: float, path_sigma: float, lidar_calib_sigma: float,
+                    min_weight: float = 0.5) -> float:
+    """Standard deviation of the log depth scale pinned by the LiDAR.
+
+    The gauge (:func:`~.poses.lidar_scale`) takes the median of per-pixel votes
+    ``1 + (z / Z_lidar - 1) / c0``. The standard error of a median is
+    ``1.2533 * 1.4826 * MAD / sqrt(n)``; votes within one LiDAR depth pixel share
+    its error, so ``n`` is the number of depth-grid cells that vote (the image
+    pixels voting times ``n_cells`` / image pixels). The stored path keeps weight
+    ``path_weight`` in the final scale (the product of its weight over the gauge's
+    applications), with its prior ``path_sigma``; ``lidar_calib_sigma`` is the
+    LiDAR's own scale error, which no data here can show.
+
+    Returns
+    -------
+    sigma : float
+        Of ``log s``.
+    """
+    ok = np.isfinite(z) & np.isfinite(z_lidar) & (z_lidar > 0) & (share >= min_weight)
+    if ok.sum() < 16:
+        se = path_sigma
+    else:
+        votes = 1.0 + (z[ok] / z_lidar[ok] - 1.0) / share[ok]
+        mad = float(np.median(np.abs(votes - np.median(votes))))
+        n = max(ok.mean() * n_cells, 1.0)
+        se = 1.2533 * 1.4826 * mad / np.sqrt(n)
+    return float(np.sqrt(((1.0 - path_weight) * se) ** 2 + (path_weight * path_sigma) ** 2
+                         + lidar_calib_sigma ** 2))
+
+
+# ------------------------------------------------------------------ search ties
+def hypothesis_moments(costs: np.ndarray, hyp, temperature: float):
+    """First and second moments of the sweep's discrete depth posterior per pixel.
+
+    ``p_k ∝ exp(-(C_k - min_k C_k) / T)`` over the hypotheses; where two distant
+    hypotheses nearly tie the second moment about either is of the order of the
+    gap squared, which is what ``depth_std`` must cover at a depth edge.
+
+    Parameters
+    ----------
+    costs : (n, H, W) array
+        Costs of the hypotheses (the sweep's, after its shiftable-window filter).
+    hyp : sequence of n (H, W) arrays
+        The hypotheses' depths (metres).
+    temperature : float
+        ``T`` in cost units (> 0).
+
+    Returns
+    -------
+    m1, m2 : (H, W) float64 arrays
+        ``E[z]`` and ``E[z^2]``.
+    """
+    cmin = costs.min(axis=0)
+    wsum = np.zeros(cmin.shape)
+    m1 = np.zeros(cmin.shape)
+    m2 = np.zeros(cmin.shape)
+    for k, zk in enumerate(hyp):
+        w = np.exp(-(costs[k].astype(np.float64) - cmin) / temperature)
+        zk = np.asarray(zk, np.float64)
+        wsum += w
+        m1 += w * zk
+        m2 += w * zk * zk
+    return m1 / wsum, m2 / wsum
+
+
+# ------------------------------------------------------------------ result
+@dataclass
+class DepthUncertainty:
+    """The parts of ``depth_std`` (variances in m^2 per pixel unless noted).
+
+    Attributes
+    ----------
+    var_photo, var_scale, var_tie : (H, W) float64 arrays
+    noise_var : float
+        Measured photometric residual variance ``sigma_e^2`` (patch MSE, grey^2).
+    tau : float
+        Temperature ``a sigma_e^2 / Q``.
+    log_scale_sigma : float
+    """
+
+    var_photo: np.ndarray
+    var_scale: np.ndarray
+    var_tie: np.ndarray
+    noise_var: float
+    tau: float
+    log_scale_sigma: float
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var_photo + self.var_scale + self.var_tie)
+
+
+@dataclass
+class LevelSystem:
+    """What the Laplace approximation needs of one solved level.
+
+    Attributes
+    ----------
+    H, c, raw_energy : (h, w) arrays
+        Photometric curvature (1/m^2), confidence, frame-averaged patch MSE.
+    photo_mask : (h, w) bool array
+    alpha, area, lam : float
+    wx, wy : arrays
+        Edge weights.
+    n_frames : int
+        Query frames of the level's passes.
+    rho : float
+        Mean residual correlation between frames
+        (:func:`frame_residual_correlation`).
+    """
+
+    H: np.ndarray
+    c: np.ndarray
+    raw_energy: np.ndarray
+    photo_mask: np.ndarray
+    alpha: float
+    area: float
+    lam: float
+    wx: np.ndarray
+    wy: np.ndarray
+    n_frames: int
+    rho: float = 0.0
+
+    def noise_var(self) -> float:
+        """``sigma_e^2``: the median frame-averaged patch MSE where the data count."""
+        ok = self.photo_mask & (self.H > 0) & np.isfinite(self.raw_energy)
+        return max(float(np.median(self.raw_energy[ok])) if ok.any() else 1e-6, 1e-12)
+
+    def tau(self) -> float:
+        """``a sigma_e^2 / Q_eff``, ``Q_eff = Q / (1 + (Q - 1) rho)`` (Kish)."""
+        q = max(self.n_frames, 1)
+        q_eff = q / (1.0 + (q - 1) * self.rho)
+        return self.area * self.noise_var() / q_eff
+
+    def diag(self) -> np.ndarray:
+        """Diagonal of the ``dz`` system (:func:`~.solver.gn_step` without damping)."""
+        return self.area * (self.H + self.alpha) * self.c * self.c + self.area * 1e-9
+
+
+def photometric_variance(fine: LevelSystem, coarse: LevelSystem | None, samples: int,
+                         tol: float, maxiter: int, seed: int = 0) -> np.ndarray:
+    """``var(z) = c^2 tau diag(A^-1)`` of the finest level (Laplace approximation).
+
+    ``A = a diag((H + alpha) c^2) + lam L`` is the ``dz`` system of
+    :func:`~.solver.gn_step` without damping; the objective ``E`` is read as the
+    negative log-likelihood ``E / (2 tau)``: its photometric part is
+    ``a / Q sum_(q, x) e^2`` (patch weights sum to one), the likelihood of ``Q_eff``
+    independent residuals of variance ``sigma_e^2`` is ``sum e^2 / (2 sigma_e^2)``,
+    so ``tau = a sigma_e^2 / Q_eff`` and ``cov(dz) = tau A^-1``; ``c`` is held at its
+    solution. The local part ``c^2 tau / A_ii`` is computed on ``fine``; the sampled
+    coupling part on ``coarse`` (a level of at most ``uncertainty_max_pixels``)
+    and bilinearly upsampled, or on ``fine`` when ``coarse`` is ``None``: on a
+    level finer than that the samples would cost more than the solve.
+
+    Returns
+    -------
+    var : (H, W) float64 array (m^2)
+    """
+    if coarse is None:
+        local, coupled = diag_inverse_rbmc(fine.diag(), fine.lam, fine.wx, fine.wy, samples,
+                                           tol, maxiter, seed, split=True)
+        return fine.c ** 2 * fine.tau() * (local + coupled)
+    import cv2
+
+    local = local_inverse_diag(fine.diag(), fine.lam, fine.wx, fine.wy)
+    _, coupled = diag_inverse_rbmc(coarse.diag(), coarse.lam, coarse.wx, coarse.wy, samples,
+                                   tol, maxiter, seed, split=True)
+    coupled_z = coarse.c ** 2 * coarse.tau() * coupled
+    h, w = fine.c.shape
+    up = cv2.resize(coupled_z.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    return fine.c ** 2 * fine.tau() * local + up.astype(np.float64)
+
+
+def tie_variance(m1: np.ndarray, m2: np.ndarray, active: np.ndarray, z: np.ndarray,
+                 scale: float = 1.0) -> np.ndarray:
+    """Second moment of the sweep's discrete posterior about the final depth ``z``.
+
+    ``E[(s z_k - z)^2] = s^2 m2 - 2 s z m1 + z^2`` where the sweep ran (``active``),
+    0 elsewhere; ``s`` is the scale the gauge applied after the sweep.
+    """
+    v = scale * scale * m2 - 2.0 * scale * z * m1 + z * z
+    return np.where(active, np.maximum(v, 0.0), 0.0)
+
+
+def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: LevelSystem,
+                               coarse: LevelSystem | None, samples: int, tol: float,
+                               maxiter: int, z_lidar: np.ndarray, lidar_cells: int,
+                               path_weight: float, path_sigma: float,
+                               lidar_calib_sigma: float, tie: tuple | None = None,
+                               seed: int = 0) -> DepthUncertainty:
+    """All parts of ``depth_std`` on the finest level (see the module docstring).
+
+    Parameters
+    ----------
+    z, c0 : (H, W) arrays
+        Final depth (m) and the confidence prior (the photometric share).
+    fine, coarse : LevelSystem
+        The finest level, and the level the coupling is sampled on (``None``: the
+        finest), :func:`photometric_variance`.
+    samples, tol, maxiter
+        :func:`diag_inverse_rbmc`.
+    z_lidar : (H, W) array
+        The phone depth the gauge votes against.
+    lidar_cells : int
+        Pixels of the phone's depth grid.
+    path_weight, path_sigma, lidar_calib_sigma
+        :func:`scale_log_sigma`.
+    tie : (m1, m2, active, scale) or None
+        The sweep's moments (already on this level's grid) and the gauge's scale
+        since the sweep.
+    """
+    var_photo = photometric_variance(fine, coarse, samples, tol, maxiter, seed)
+    share = np.ones_like(z) if c0 is None else np.asarray(c0, np.float64)
+    sig = scale_log_sigma(z, z_lidar, share, lidar_cells, path_weight, path_sigma,
+                          lidar_calib_sigma)
+    var_scale = (sig * share * z) ** 2
+    var_tie = (np.zeros_like(z) if tie is None
+               else tie_variance(tie[0], tie[1], tie[2], z, tie[3]))
+    return DepthUncertainty(var_photo, var_scale, var_tie, fine.noise_var(), fine.tau(), sig)
+
+
+def frame_residual_correlation(problem, z: np.ndarray, frames, max_frames: int = 6,
+                               step: int = 2) -> float:
+    """Mean pairwise correlation of the query frames' residual maps at depth ``z``.
+
+    Every residual ``I_q(x_q) - I_r(x)`` shares the reference image (its noise, its
+    rendering or sensor errors), and misregistration errors are alike in frames
+    with similar baselines, so the ``Q`` frames are not ``Q`` independent
+    measurements. With mean pairwise correlation ``rho`` the effective number is
+    Kish's ``Q / (1 + (Q - 1) rho)``. Measured on up to ``max_frames`` evenly
+    spread frames, on every ``step``-th pixel where all of them are valid.
+
+    Returns
+    -------
+    rho : float in [0, 1]
+    """
+    pick = frames[:: max(1, len(frames) // max_frames)][:max_frames]
+    if len(pick) < 2:
+        return 0.0
+    zf = np.asarray(z, np.float32)
+    res, valid = [], np.asarray(problem.mask, bool).copy()
+    for fg in pick:
+        e, _, mf, _ = problem.frame_residuals(fg, zf)
+        res.append(e[::step, ::step].astype(np.float64))
+        valid = valid & (mf > 0) if valid.shape == mf.shape else valid
+    v = valid[::step, ::step]
+    if v.sum() < 16:
+        return 0.0
+    X = np.stack([r[v] for r in res])
+    X -= X.mean(axis=1, keepdims=True)
+    sd = np.sqrt(np.add.reduce(X * X, axis=1))
+    C = (X @ X.T) / np.maximum(np.outer(sd, sd), 1e-30)
+    k = len(pick)
+    rho = (C.sum() - np.trace(C)) / (k * (k - 1))
+    return float(np.clip(rho, 0.0, 1.0))

@@ -1,0 +1,161 @@
+"""depth_std of the explicit solver (hndr_classic/explicit/uncertainty.py), its file
+contract and the uncertainty metrics of ``hndr evaluate``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hndr_classic.errors import HndrError
+from hndr_classic.explicit.solver import edge_weights, laplacian
+from hndr_classic.explicit.uncertainty import (
+    LevelSystem,
+    diag_inverse_rbmc,
+    hypothesis_moments,
+    local_inverse_diag,
+    pcg_jacobi_block,
+    photometric_variance,
+    tie_variance,
+)
+from hndr_classic.metrics import near_depth_edge, sparsification, uncertainty_metrics
+from hndr_classic.result import DepthResult, load_depth_std, save_result
+
+
+def _system(seed=1, shape=(20, 28)):
+    rng = np.random.default_rng(seed)
+    H, W = shape
+    I = (rng.random(shape) * 0.2).astype(np.float32)
+    I[:, W // 2:] += 0.5  # an image edge: the smoothness is cut there
+    wx, wy = edge_weights(I, 0.05, 0.05)
+    # photometric curvature: textured left half, weak right half
+    curv = np.exp(rng.normal(0.0, 1.0, shape)) * np.where(np.arange(W) < W // 2, 50.0, 0.5)
+    return curv, wx, wy
+
+
+def test_block_pcg_solves_every_column():
+    curv, wx, wy = _system()
+    A = (3.0 * laplacian(wx, wy)).toarray() + np.diag(curv.ravel())
+    B = np.random.default_rng(0).standard_normal((A.shape[0], 5))
+    import scipy.sparse as sp
+
+    X, it = pcg_jacobi_block(sp.csr_matrix(A), B, 1e-10, 5000)
+    assert it < 5000
+    np.testing.assert_allclose(A @ X, B, atol=1e-7)
+
+
+def test_rbmc_matches_the_dense_inverse_diagonal():
+    curv, wx, wy = _system()
+    lam = 3.0
+    exact = np.diag(np.linalg.inv((lam * laplacian(wx, wy)).toarray()
+                                  + np.diag(curv.ravel()))).reshape(curv.shape)
+    est = diag_inverse_rbmc(curv, lam, wx, wy, samples=64, tol=1e-8, maxiter=5000, seed=3)
+    rel = np.abs(est / exact - 1.0)
+    rel_std = np.abs(np.sqrt(est / exact) - 1.0)
+    # measured at 64 samples: variance median 0.3 %, 90th percentile < 10 %; std 95th
+    # percentile ~5 %, the weakly textured half (strong coupling) being the worst
+    assert np.median(rel) < 0.05 and np.percentile(rel, 90) < 0.10
+    assert np.percentile(rel_std, 95) < 0.10
+    # the local part alone (1/A_ii) is overconfident wherever neighbours share information
+    local = local_inverse_diag(curv, lam, wx, wy)
+    assert np.all(local <= exact * (1 + 1e-9))
+    W = curv.shape[1]
+    assert np.median((exact / local)[:, W // 2:]) > 1.3  # weak texture: strongly coupled
+
+
+def test_photometric_variance_is_the_gaussian_posterior():
+    # linear Gaussian problem with known noise: z = x + c dz observed through
+    # curvature H (noise variance sigma2 per pixel, Q independent frames); the
+    # Laplace posterior is exact and equals c^2 tau A^-1
+    curv, wx, wy = _system(seed=2)
+    rng = np.random.default_rng(5)
+    c = np.clip(rng.random(curv.shape), 0.2, 1.0)
+    sigma2, Q, area, alpha, lam = 2e-4, 10, 4.0, 0.01, 3.0
+    sys_ = LevelSystem(H=curv, c=c, raw_energy=np.full(curv.shape, sigma2),
+                       photo_mask=np.ones(curv.shape, bool), alpha=alpha, area=area, lam=lam,
+                       wx=wx, wy=wy, n_frames=Q, rho=0.0)
+    A = (lam * laplacian(wx, wy)).toarray() + np.diag(sys_.diag().ravel())
+    exact = (c.ravel() ** 2 * area * sigma2 / Q * np.diag(np.linalg.inv(A))).reshape(c.shape)
+    est = photometric_variance(sys_, None, samples=64, tol=1e-8, maxiter=5000, seed=4)
+    rel = np.abs(np.sqrt(est / exact) - 1.0)
+    assert np.percentile(rel, 95) < 0.10
+    # correlated frames count less (Kish): rho = 1 is one frame
+    sys_.rho = 1.0
+    est1 = photometric_variance(sys_, None, samples=64, tol=1e-8, maxiter=5000, seed=4)
+    np.testing.assert_allclose(est1, est * Q, rtol=1e-6)
+
+
+def test_tie_of_two_hypotheses_spans_the_gap():
+    shape = (3, 3)
+    hyp = [np.full(shape, z) for z in (0.30, 0.35, 0.40, 0.45)]
+    costs = np.stack([np.full(shape, v) for v in (1.0, 9.0, 9.0, 1.0)])  # 0.30 and 0.45 tie
+    m1, m2 = hypothesis_moments(costs, hyp, temperature=0.1)
+    v = tie_variance(m1, m2, np.ones(shape, bool), np.full(shape, 0.30))
+    np.testing.assert_allclose(np.sqrt(v), 0.15 / np.sqrt(2), rtol=1e-3)
+    # a clear winner: no spread
+    costs[3] = 5.0
+    m1, m2 = hypothesis_moments(costs, hyp, temperature=0.1)
+    assert np.sqrt(tie_variance(m1, m2, np.ones(shape, bool), np.full(shape, 0.30))).max() < 1e-4
+
+
+def test_uncertainty_metrics_on_gaussian_errors():
+    rng = np.random.default_rng(0)
+    H, W = 120, 90
+    gt = np.full((H, W), 0.4)
+    gt[:, W // 2:] = 0.3  # a depth edge
+    sig = np.exp(rng.normal(np.log(2e-3), 0.7, (H, W)))
+    est = gt + sig * rng.standard_normal((H, W))
+    m = uncertainty_metrics(est, sig, gt)
+    assert abs(m["gt_within_1sigma"] - 0.683) < 0.02
+    assert abs(m["gt_within_2sigma"] - 0.954) < 0.01
+    assert m["gt_mae_drop20_pct"] > 30  # the sigma ranks the errors
+    assert 0 <= m["gt_ause_mm"] < 0.5
+    assert np.all(np.array(m["sparsification_oracle_mm"])
+                  <= np.array(m["sparsification_mae_mm"]) + 1e-12)
+    # twice-too-small sigma is caught
+    assert uncertainty_metrics(est, sig / 2, gt)["gt_within_1sigma"] < 0.45
+    near = near_depth_edge(gt)
+    assert near[:, W // 2].all() and not near[:, 0].any()
+
+
+def test_sparsification_oracle_is_decreasing():
+    e = np.random.default_rng(1).random(1000)
+    curve = sparsification(e, e)
+    assert np.all(np.diff(curve) <= 1e-12)
+
+
+def test_depth_std_file_contract(tmp_path):
+    d = np.full((6, 5), 0.4, np.float32)
+    res = DepthResult(d, np.ones_like(d), "classic", 1.0, depth_std=np.full((6, 5), 1e-3))
+    p = tmp_path / "r.npz"
+    save_result(p, res)
+    np.testing.assert_allclose(load_depth_std(p), 1e-3)
+    save_result(tmp_path / "n.npz", DepthResult(d, np.ones_like(d), "zavg", 1.0))
+    assert load_depth_std(tmp_path / "n.npz") is None
+    for bad, msg in ((np.full((6, 4), 1e-3), "shape"), (np.full((6, 5), np.nan), "NaN"),
+                     (np.full((6, 5), -1.0), "negative")):
+        with pytest.raises(HndrError, match=f"depth_std: .*{msg}"):
+            DepthResult(d, np.ones_like(d), "classic", 1.0, depth_std=bad)
+    # a file whose depth_std was tampered with is refused on load
+    np.savez(tmp_path / "t.npz", depth=d, depth_std=np.full((6, 5), -1.0, np.float32))
+    with pytest.raises(HndrError, match="depth_std: contains negative"):
+        load_depth_std(tmp_path / "t.npz")
+
+
+def test_refine_classic_reports_depth_std_that_covers_the_truth(tmp_path):
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.explicit.toy import make_toy_bundle
+    from hndr_classic.result import RefineRequest
+
+    make_toy_bundle(tmp_path / "toy.npz", shape=(96, 72), frames=12, seed=0)
+    b = load_bundle(tmp_path / "toy.npz")
+    res = refine_classic(b, RefineRequest(progress=False))
+    assert res.depth_std is not None and res.depth_std.shape == res.depth.shape
+    assert np.isfinite(res.depth_std).all() and (res.depth_std > 0).all()
+    m = uncertainty_metrics(res.depth, res.depth_std, b.gt_depth)
+    # on this 72-px-wide toy the error bar is wide (measured: all pixels within
+    # 1 sigma); it must at least not be overconfident
+    assert m["gt_within_2sigma"] >= 0.9
+    off = refine_classic(b, RefineRequest(progress=False, overrides={"uncertainty": False}))
+    assert off.depth_std is None
+    np.testing.assert_array_equal(off.depth, res.depth)  # the estimate does not move the depth

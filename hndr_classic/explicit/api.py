@@ -610,13 +610,13 @@ def _uncertainty(run: _Run, state: LevelState):
                                wy=wts.wy, n_frames=n_frames, rho=rho)
 
     assert run.last_level is not None
+    lv = 0
+    z = state.depth()
     fine = system(run.last_level)
     coarse = None
     if run.unc_level is not None and run.unc_level[0] is not run.last_level[0]:
         coarse = system(run.unc_level)
         coarse.rho = fine.rho  # measured where the final depth lives
-    lv = 0
-    z = state.depth()
     tie = None
     st = run.search_stats
     if st and run.search_lv is not None:
@@ -627,6 +627,13 @@ def _uncertainty(run: _Run, state: LevelState):
             m1, m2 = _resize(st["m1"], shape), _resize(st["m2"], shape)
             active = _resize(st["active"].astype(np.float32), shape) > 0.5
         tie = (m1, m2, active, run.search_scale)
+    share = state.c0 if state.c0 is not None else np.ones_like(z)
+    lidar_var = (unc.lidar_noise_var(z, run.z_lidar(lv), share, None if tie is None else tie[2])
+                 if cfg.use_offsets and cfg.lidar_init == "zavg" else None)
+    for s_ in (fine, coarse):
+        if s_ is not None:
+            s_.lidar_var = lidar_var
+            s_.pixels_per_cell = s_.H.size / run.zlow.size
     if cfg.refine_poses and run.poses.scale_history:
         # each application of the gauge leaves the stored path this share of the scale
         wl, wp = cfg.lidar_scale_sigma ** -2, cfg.pose_sigma_rel ** -2

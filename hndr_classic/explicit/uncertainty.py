@@ -271,6 +271,11 @@ class LevelSystem:
     rho : float
         Mean residual correlation between frames
         (:func:`frame_residual_correlation`).
+    lidar_var : float or None
+        Measured variance of the LiDAR depth per depth-grid cell (m^2,
+        :func:`lidar_noise_var`); ``None`` keeps the objective's ``alpha``.
+    pixels_per_cell : float
+        Level pixels per LiDAR depth-grid cell (their LiDAR errors are one).
     """
 
     H: np.ndarray
@@ -284,6 +289,8 @@ class LevelSystem:
     wy: np.ndarray
     n_frames: int
     rho: float = 0.0
+    lidar_var: float | None = None
+    pixels_per_cell: float = 1.0
 
     def noise_var(self) -> float:
         """``sigma_e^2``: the median frame-averaged patch MSE where the data count."""
@@ -296,9 +303,41 @@ class LevelSystem:
         q_eff = q / (1.0 + (q - 1) * self.rho)
         return self.area * self.noise_var() / q_eff
 
+    def alpha_post(self) -> float:
+        """The LiDAR weight of the posterior.
+
+        ``alpha`` of the objective is a regularisation weight, not a noise model:
+        against patch MSEs of ~1e-4 it implies a LiDAR error of ~10 cm. With a
+        measured LiDAR variance ``s_L^2`` the LiDAR term is replaced by its
+        likelihood, ``tau^-1 a alpha' = 1 / (s_L^2 n_cell)`` per pixel (the pixels of a
+        depth-grid cell share one LiDAR error): ``alpha' = tau / (a s_L^2 n_cell)``.
+        """
+        if self.lidar_var is None:
+            return self.alpha
+        return self.tau() / (self.area * max(self.lidar_var, 1e-12) * max(self.pixels_per_cell, 1.0))
+
     def diag(self) -> np.ndarray:
         """Diagonal of the ``dz`` system (:func:`~.solver.gn_step` without damping)."""
-        return self.area * (self.H + self.alpha) * self.c * self.c + self.area * 1e-9
+        return self.area * (self.H + self.alpha_post()) * self.c * self.c + self.area * 1e-9
+
+
+def lidar_share(system: LevelSystem, tol: float, maxiter: int) -> np.ndarray:
+    """How much of a common LiDAR error ends up in the depth: ``dz/dZ_lidar`` per pixel.
+
+    The phone depth's error is smooth (its blur, its bias over a surface): not
+    independent per depth cell, so the Laplace posterior, which averages it over
+    every pixel the smoothness ties together, would shrink it. Its part of the
+    error is instead ``s_L sigma_L``, with ``s_L = c A^-1 (a alpha' c)`` the
+    response of the depth to a LiDAR error common to a neighbourhood (1 where the
+    LiDAR alone sets the depth, 0 where the images do).
+    """
+    from hndr_classic.explicit.solver import laplacian, pcg_jacobi
+
+    c = system.c
+    A = (system.lam * laplacian(system.wx, system.wy) + sp.diags(system.diag().ravel())).tocsr()
+    rhs = (system.area * system.alpha_post() * c).ravel()
+    x, _ = pcg_jacobi(A, rhs, np.zeros_like(rhs), tol, maxiter)
+    return np.clip(c * x.reshape(c.shape), 0.0, 1.0)
 
 
 def photometric_variance(fine: LevelSystem, coarse: LevelSystem | None, samples: int,
@@ -374,6 +413,17 @@ def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: Le
         since the sweep.
     """
     var_photo = photometric_variance(fine, coarse, samples, tol, maxiter, seed)
+    var_lidar = np.zeros_like(z)
+    if fine.lidar_var is not None:
+        import cv2
+
+        base = coarse if coarse is not None else fine
+        sl = lidar_share(base, tol, maxiter)
+        if base is not fine:
+            sl = cv2.resize(sl.astype(np.float32), (z.shape[1], z.shape[0]),
+                            interpolation=cv2.INTER_LINEAR).astype(np.float64)
+        var_lidar = sl * sl * fine.lidar_var
+    var_photo = var_photo + var_lidar
     share = np.ones_like(z) if c0 is None else np.asarray(c0, np.float64)
     sig = scale_log_sigma(z, z_lidar, share, lidar_cells, path_weight, path_sigma,
                           lidar_calib_sigma)
@@ -381,6 +431,24 @@ def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: Le
     var_tie = (np.zeros_like(z) if tie is None
                else tie_variance(tie[0], tie[1], tie[2], z, tie[3]))
     return DepthUncertainty(var_photo, var_scale, var_tie, fine.noise_var(), fine.tau(), sig)
+
+
+def lidar_noise_var(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray,
+                    exclude: np.ndarray | None = None, min_share: float = 0.5) -> float | None:
+    """Robust variance of ``z - Z_lidar`` where the depth is mostly photometric.
+
+    There (``c0 >= min_share``, away from the sweep's depth-edge windows
+    ``exclude``) the refined depth is set by the images, so its difference to the
+    phone depth measures the phone depth's own error, blur of fine relief
+    included. ``(1.4826 MAD)^2``; ``None`` with fewer than 100 such pixels.
+    """
+    ok = np.isfinite(z) & np.isfinite(z_lidar) & (share >= min_share)
+    if exclude is not None:
+        ok &= ~exclude
+    if ok.sum() < 100:
+        return None
+    r = (z - z_lidar)[ok]
+    return float((1.4826 * np.median(np.abs(r - np.median(r)))) ** 2)
 
 
 def frame_residual_correlation(problem, z: np.ndarray, frames, max_frames: int = 6,

@@ -410,6 +410,112 @@ def _stats_table(stats: dict) -> str:
     return "<table>" + head + "".join(body) + "</table>"
 
 
+def fig_sigma_error(path, sigma_mm: np.ndarray, err_mm: np.ndarray, valid: np.ndarray) -> Path:
+    """``depth_std`` beside the absolute error against the truth, one scale (mm)."""
+    from hndr_classic.viz import ERROR_CMAP
+
+    v = np.concatenate([sigma_mm[valid], err_mm[valid]])
+    vmax = max(float(np.percentile(v, 95)) if v.size else 1.0, 1e-3)
+    fig, axes = _panel_grid(2, sigma_mm.shape)
+    im = None
+    for ax, (name, m) in zip(axes, (("sigma (depth_std)", sigma_mm), ("|z - gt|", err_mm))):
+        im = ax.imshow(np.where(valid, m, np.nan), cmap=ERROR_CMAP, vmin=0.0, vmax=vmax)
+        _image_axes(ax, name)
+    cb = fig.colorbar(im, ax=list(axes), shrink=0.8, extend="max")
+    cb.set_label("[mm] (shared scale)")
+    return _save(fig, path)
+
+
+def fig_reliability(path, curves: dict) -> Path:
+    """Observed vs expected coverage of the Gaussian intervals ``|err| <= k sigma``.
+
+    ``curves``: name -> (expected (m,), observed (m,)).
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(3.6, 3.4), layout="constrained")
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    for i, (name, (exp, obs)) in enumerate(curves.items()):
+        ax.plot(exp, obs, marker=".", color=f"C{i}", label=name)
+    ax.set_xlabel("expected coverage (Gaussian)")
+    ax.set_ylabel("observed fraction of pixels")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    ax.set_title("reliability of depth_std")
+    return _save(fig, path)
+
+
+def fig_sparsification(path, unc: dict) -> Path:
+    """MAE of the kept pixels as the largest-sigma ones are dropped, and the oracle."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.2, 3.2), layout="constrained")
+    f = np.asarray(unc["sparsification_fractions"]) * 100
+    ax.plot(f, unc["sparsification_mae_mm"], marker=".", label="by depth_std")
+    ax.plot(f, unc["sparsification_oracle_mm"], marker=".", color="0.4", label="oracle (by error)")
+    ax.set_xlabel("pixels removed [%]")
+    ax.set_ylabel("MAE of the rest [mm]")
+    ax.set_title(f"sparsification, AUSE {unc['gt_ause_mm']:.3g} mm")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+#: Expected coverages of the reliability diagram.
+RELIABILITY_LEVELS = np.linspace(0.05, 0.95, 19)
+
+
+def reliability_curve(err: np.ndarray, sigma: np.ndarray, levels=RELIABILITY_LEVELS):
+    """Expected vs observed coverage of central Gaussian intervals.
+
+    Returns
+    -------
+    expected, observed : (m,) arrays
+    """
+    from scipy.stats import norm
+
+    k = norm.ppf(0.5 + levels / 2)
+    r = np.abs(err) / np.maximum(sigma, 1e-12)
+    return levels, np.array([float(np.mean(r <= kk)) for kk in k])
+
+
+def uncertainty_section(figs_dir: Path, bundle: str, depth: np.ndarray, sigma: np.ndarray,
+                        gt: np.ndarray, label: str) -> tuple[list[str], list[str]]:
+    """HTML parts and figures (relative paths) of one method's ``depth_std``."""
+    from hndr_classic.metrics import evaluation_mask, near_depth_edge, uncertainty_metrics
+
+    valid = evaluation_mask(gt) & np.isfinite(depth) & (sigma > 0)
+    unc = uncertainty_metrics(depth, sigma, gt)
+    err = depth - gt
+    near = near_depth_edge(gt)
+    parts = [f"<h3>Uncertainty ({html.escape(label)})</h3>",
+             "<p class='note'>" + html.escape(
+                 f"within 1/2/3 sigma: {unc['gt_within_1sigma']:.3f} / {unc['gt_within_2sigma']:.3f}"
+                 f" / {unc['gt_within_3sigma']:.3f} (Gaussian 0.683 / 0.954 / 0.997); near depth "
+                 f"edges {unc['gt_within_1sigma_near_edge']:.3f} / {unc['gt_within_2sigma_near_edge']:.3f}"
+                 f", elsewhere {unc['gt_within_1sigma_elsewhere']:.3f} / "
+                 f"{unc['gt_within_2sigma_elsewhere']:.3f}; NLL {unc['gt_nll']:.3f}; AUSE "
+                 f"{unc['gt_ause_mm']:.3g} mm; dropping the 20 % largest sigma lowers the MAE "
+                 f"by {unc['gt_mae_drop20_pct']:.1f} %.") + "</p>"]
+    figs = []
+    for name, fn, args, caption in (
+        ("sigma", fig_sigma_error, (sigma * 1000, np.abs(err) * 1000, valid),
+         "depth_std beside the absolute error against the truth (one scale, 95th percentile)."),
+        ("reliability", fig_reliability,
+         ({"all": reliability_curve(err[valid], sigma[valid]),
+           "near edges": reliability_curve(err[valid & near], sigma[valid & near]),
+           "elsewhere": reliability_curve(err[valid & ~near], sigma[valid & ~near])},),
+         "Observed fraction of pixels inside the central Gaussian interval of each "
+         "expected coverage; on the diagonal the error bars are calibrated."),
+        ("sparsification", fig_sparsification, (unc,),
+         "MAE of the remaining pixels as the largest-sigma pixels are removed, and the "
+         "oracle that removes the largest errors first; AUSE is the area between them."),
+    ):
+        rel = f"figures/{bundle}_{label}_{name}.png"
+        fn(figs_dir / f"{bundle}_{label}_{name}.png", *args)
+        figs.append(rel)
+        parts.append(_figure(rel, caption))
+    return parts, figs
+
+
 def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]) -> tuple[str, list[str]]:
     """Figures and HTML of one bundle; returns (html, figure paths relative to DIR)."""
     from hndr_classic.bundle import load_bundle
@@ -428,7 +534,9 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
         image = b.image(0)
         K = b.K[0]
         gt = b.gt_depth
-    depths, confs = {}, {}
+    from hndr_classic.result import load_depth_std
+
+    depths, confs, sigmas = {}, {}, {}
     for m in methods:
         rec = main_record(results, bundle, m)
         if rec is None or rec.get("status") != OK:
@@ -437,6 +545,9 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
         depths[m] = load_depth_file(npz)
         with NpzReader(npz) as r:
             confs[m] = r.array("confidence")
+        std = load_depth_std(npz, depths[m].shape)
+        if std is not None:
+            sigmas[m] = std
     if not depths:
         parts.append('<p class="missing">No method finished on this bundle.</p></section>')
         return "\n".join(parts), figs
@@ -509,6 +620,12 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
         add("histograms", fig_histograms, errs, "z - z_avg [mm]",
             "refinement relative to Z_avg (no ground truth)",
             caption="Histograms of each solver's change to the LiDAR baseline.")
+    # Error bars, where a method gave them and the truth can check them.
+    if gt is not None:
+        for m, sig in sigmas.items():
+            p_, f_ = uncertainty_section(figs_dir, bundle, depths[m], sig, gt, m)
+            parts.extend(p_)
+            figs.extend(f_)
     # Where they disagree.
     textured = texture_mask(image)
     edge_src = "ground truth" if gt is not None else "Z_avg" if "zavg" in depths else pair[0] if pair else next(iter(depths))

@@ -159,3 +159,19 @@ def test_refine_classic_reports_depth_std_that_covers_the_truth(tmp_path):
     off = refine_classic(b, RefineRequest(progress=False, overrides={"uncertainty": False}))
     assert off.depth_std is None
     np.testing.assert_array_equal(off.depth, res.depth)  # the estimate does not move the depth
+
+
+def test_report_uncertainty_section(tmp_path):
+    from compare.report import reliability_curve, uncertainty_section
+
+    rng = np.random.default_rng(2)
+    gt = np.full((80, 60), 0.4)
+    gt[:, 30:] = 0.3
+    sig = np.full(gt.shape, 2e-3)
+    est = gt + sig * rng.standard_normal(gt.shape)
+    exp, obs = reliability_curve((est - gt).ravel(), sig.ravel())
+    assert np.abs(obs - exp).max() < 0.03
+    (tmp_path / "figures").mkdir()
+    parts, figs = uncertainty_section(tmp_path / "figures", "b", est, sig, gt, "classic")
+    assert len(figs) == 3 and all((tmp_path / f).stat().st_size > 1000 for f in figs)
+    assert "within 1/2/3 sigma" in "".join(parts)

@@ -19,6 +19,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "classic": ("hndr_classic.explicit.bench:main",
                 "explicit solver: accuracy vs Z_avg, speed, memory, scaling table"),
     "neural": ("hndr_neural.bench:main", "implicit (MLP) solver benchmark"),
+    "uncertainty": ("compare.scripts.uncertainty_cost:main",
+                    "explicit solver: depth_std cost as a ratio of solve time, and calibration"),
 }
 
 

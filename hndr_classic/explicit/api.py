@@ -440,6 +440,9 @@ def _search(run: _Run) -> float:
         lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1),
         stats=run.search_stats)
     run.timings["search_seconds"] = run.timings.get("search_seconds", 0.0) + time.perf_counter() - t0
+    if run.search_stats is not None:
+        run.timings["uncertainty_sweep_seconds"] = (run.timings.get("uncertainty_sweep_seconds", 0.0)
+                                                    + run.search_stats["seconds"])
     run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
     run.search_scale = 1.0  # these winners are found under the current poses
     return float(acc.mean())
@@ -583,7 +586,9 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
         t0 = time.perf_counter()
         unc = _uncertainty(run, state)
         depth_std = unc.std.astype(np.float32)
-        extras.update(uncertainty_seconds=time.perf_counter() - t0,
+        # the sweep's share (its posterior moments) was timed where it ran
+        extras.update(uncertainty_seconds=time.perf_counter() - t0
+                      + run.timings.get("uncertainty_sweep_seconds", 0.0),
                       uncertainty_noise_var=unc.noise_var,
                       uncertainty_log_scale_sigma=unc.log_scale_sigma)
     out_cfg = cfg.to_dict()

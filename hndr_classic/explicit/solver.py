@@ -412,8 +412,10 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     if stats is not None:
         from hndr_classic.explicit.uncertainty import hypothesis_moments
 
+        t_stats = time.perf_counter()
         # cost differences below the acceptance margin are what the sweep itself
         # treats as indistinguishable: that margin is the posterior's temperature
         m1, m2 = hypothesis_moments(cs, hyp[:n], max(accept * s2, 1e-12))
-        stats.update(m1=m1, m2=m2, active=(zmax - zmin) > min_range_m)
+        stats.update(m1=m1, m2=m2, active=(zmax - zmin) > min_range_m,
+                     seconds=time.perf_counter() - t_stats)
     return z, accepted

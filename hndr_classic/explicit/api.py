@@ -610,6 +610,7 @@ def _uncertainty(run: _Run, state: LevelState):
         frames = [problem.frames[k] for k in run.plan.level_idx[lv]]
         z = state.depth() if problem.shape == state.c.shape else None
         rho = unc.frame_residual_correlation(problem, z, frames) if z is not None else 0.0
+        run.timings["uncertainty_frame_rho"] = rho
         return unc.LevelSystem(H=d.H, c=c, raw_energy=d.raw_energy, photo_mask=problem.mask,
                                alpha=wts.alpha, area=problem.area, lam=wts.lam, wx=wts.wx,
                                wy=wts.wy, n_frames=n_frames, rho=rho)
@@ -635,10 +636,14 @@ def _uncertainty(run: _Run, state: LevelState):
     share = state.c0 if state.c0 is not None else np.ones_like(z)
     lidar_var = (unc.lidar_noise_var(z, run.z_lidar(lv), share, None if tie is None else tie[2])
                  if cfg.use_offsets and cfg.lidar_init == "zavg" else None)
+    # one LiDAR error is shared by the pixels of its blur footprint (2 pi sigma^2
+    # depth-grid cells, sigma its measured edge blur), not drawn per cell
+    blur = edge_blur_sigma_px(run.zlow)
+    cells = 2.0 * np.pi * (2.0 if blur is None else blur) ** 2
     for s_ in (fine, coarse):
         if s_ is not None:
             s_.lidar_var = lidar_var
-            s_.pixels_per_cell = s_.H.size / run.zlow.size
+            s_.pixels_per_cell = cells * s_.H.size / run.zlow.size
     if cfg.refine_poses and run.poses.scale_history:
         # each application of the gauge leaves the stored path this share of the scale
         wl, wp = cfg.lidar_scale_sigma ** -2, cfg.pose_sigma_rel ** -2

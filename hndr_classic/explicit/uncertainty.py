@@ -275,7 +275,7 @@ class LevelSystem:
         Measured variance of the LiDAR depth per depth-grid cell (m^2,
         :func:`lidar_noise_var`); ``None`` keeps the objective's ``alpha``.
     pixels_per_cell : float
-        Level pixels per LiDAR depth-grid cell (their LiDAR errors are one).
+        Level pixels that share one LiDAR error (the phone depth's blur footprint).
     """
 
     H: np.ndarray
@@ -309,8 +309,9 @@ class LevelSystem:
         ``alpha`` of the objective is a regularisation weight, not a noise model:
         against patch MSEs of ~1e-4 it implies a LiDAR error of ~10 cm. With a
         measured LiDAR variance ``s_L^2`` the LiDAR term is replaced by its
-        likelihood, ``tau^-1 a alpha' = 1 / (s_L^2 n_cell)`` per pixel (the pixels of a
-        depth-grid cell share one LiDAR error): ``alpha' = tau / (a s_L^2 n_cell)``.
+        likelihood, ``tau^-1 a alpha' = 1 / (s_L^2 n)`` per pixel (the ``n`` pixels of
+        the phone depth's blur footprint share one LiDAR error):
+        ``alpha' = tau / (a s_L^2 n)``.
         """
         if self.lidar_var is None:
             return self.alpha
@@ -327,17 +328,20 @@ def lidar_share(system: LevelSystem, tol: float, maxiter: int) -> np.ndarray:
     The phone depth's error is smooth (its blur, its bias over a surface): not
     independent per depth cell, so the Laplace posterior, which averages it over
     every pixel the smoothness ties together, would shrink it. Its part of the
-    error is instead ``s_L sigma_L``, with ``s_L = c A^-1 (a alpha' c)`` the
-    response of the depth to a LiDAR error common to a neighbourhood (1 where the
-    LiDAR alone sets the depth, 0 where the images do).
+    error is instead ``s_L sigma_L``: the response of the depth to a LiDAR error
+    ``delta`` common to a neighbourhood. The depth is ``z = Z_s + c dz`` with the
+    baseline ``Z_s`` the LiDAR itself away from depth edges, so ``delta`` moves
+    ``z`` directly and the images pull it back: ``A d_dz = -a H c delta``, hence
+    ``s_L = 1 - c A^-1 (a H c)`` (1 where the LiDAR alone sets the depth, 0 where
+    the images do).
     """
     from hndr_classic.explicit.solver import laplacian, pcg_jacobi
 
     c = system.c
     A = (system.lam * laplacian(system.wx, system.wy) + sp.diags(system.diag().ravel())).tocsr()
-    rhs = (system.area * system.alpha_post() * c).ravel()
+    rhs = (system.area * system.H * c).ravel()
     x, _ = pcg_jacobi(A, rhs, np.zeros_like(rhs), tol, maxiter)
-    return np.clip(c * x.reshape(c.shape), 0.0, 1.0)
+    return np.clip(1.0 - c * x.reshape(c.shape), 0.0, 1.0)
 
 
 def photometric_variance(fine: LevelSystem, coarse: LevelSystem | None, samples: int,
@@ -451,37 +455,38 @@ def lidar_noise_var(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray,
     return float((1.4826 * np.median(np.abs(r - np.median(r)))) ** 2)
 
 
-def frame_residual_correlation(problem, z: np.ndarray, frames, max_frames: int = 6,
-                               step: int = 2) -> float:
-    """Mean pairwise correlation of the query frames' residual maps at depth ``z``.
+def frame_residual_correlation(problem, z: np.ndarray, frames, max_frames: int = 6) -> float:
+    """Mean correlation between query frames of what they say about the depth.
 
     Every residual ``I_q(x_q) - I_r(x)`` shares the reference image (its noise, its
     rendering or sensor errors), and misregistration errors are alike in frames
     with similar baselines, so the ``Q`` frames are not ``Q`` independent
-    measurements. With mean pairwise correlation ``rho`` the effective number is
+    measurements. What matters for the depth is the Gauss-Newton score of each
+    frame, the patch-filtered ``b_q = G * (j_q e_q)`` (``j_q = de_q/dz``): with ``k``
+    frames, ``f = mean_x (sum_q b_q)^2 / mean_x sum_q b_q^2 = 1 + (k - 1) rho``
+    (1 if independent, ``k`` if identical). The effective number of frames is then
     Kish's ``Q / (1 + (Q - 1) rho)``. Measured on up to ``max_frames`` evenly
-    spread frames, on every ``step``-th pixel where all of them are valid.
+    spread frames where all of them see the patch.
 
     Returns
     -------
     rho : float in [0, 1]
     """
     pick = frames[:: max(1, len(frames) // max_frames)][:max_frames]
-    if len(pick) < 2:
+    k = len(pick)
+    if k < 2:
         return 0.0
     zf = np.asarray(z, np.float32)
-    res, valid = [], np.asarray(problem.mask, bool).copy()
+    total = np.zeros(problem.shape)
+    sq = np.zeros(problem.shape)
+    valid = np.asarray(problem.mask, bool).copy()
     for fg in pick:
-        e, _, mf, _ = problem.frame_residuals(fg, zf)
-        res.append(e[::step, ::step].astype(np.float64))
-        valid = valid & (mf > 0) if valid.shape == mf.shape else valid
-    v = valid[::step, ::step]
-    if v.sum() < 16:
+        e, j, mf, _ = problem.frame_residuals(fg, zf)
+        b = problem._G(j * e).astype(np.float64)
+        total += b
+        sq += b * b
+        valid &= problem._G(mf) > 0.999
+    if valid.sum() < 16:
         return 0.0
-    X = np.stack([r[v] for r in res])
-    X -= X.mean(axis=1, keepdims=True)
-    sd = np.sqrt(np.add.reduce(X * X, axis=1))
-    C = (X @ X.T) / np.maximum(np.outer(sd, sd), 1e-30)
-    k = len(pick)
-    rho = (C.sum() - np.trace(C)) / (k * (k - 1))
-    return float(np.clip(rho, 0.0, 1.0))
+    f = float(np.mean(total[valid] ** 2) / max(np.mean(sq[valid]), 1e-300))
+    return float(np.clip((f - 1.0) / (k - 1), 0.0, 1.0))

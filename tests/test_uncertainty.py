@@ -156,6 +156,14 @@ def test_refine_classic_reports_depth_std_that_covers_the_truth(tmp_path):
     # on this 72-px-wide toy the error bar is wide (measured: all pixels within
     # 1 sigma); it must at least not be overconfident
     assert m["gt_within_2sigma"] >= 0.9
+    # hndr evaluate's path: the same metrics from the saved file
+    from compare.commands.bundle_tools import evaluate_depth
+
+    save_result(tmp_path / "r.npz", res)
+    ev = evaluate_depth(b, res.depth, frames=[1, 2], depth_std=load_depth_std(tmp_path / "r.npz"))
+    assert ev["gt_within_1sigma"] == pytest.approx(m["gt_within_1sigma"], abs=1e-6)
+    with pytest.raises(HndrError, match="depth_std: shape"):
+        evaluate_depth(b, res.depth, frames=[1], depth_std=res.depth_std[:-1])
     off = refine_classic(b, RefineRequest(progress=False, overrides={"uncertainty": False}))
     assert off.depth_std is None
     np.testing.assert_array_equal(off.depth, res.depth)  # the estimate does not move the depth

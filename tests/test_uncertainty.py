@@ -183,3 +183,18 @@ def test_report_uncertainty_section(tmp_path):
     parts, figs = uncertainty_section(tmp_path / "figures", "b", est, sig, gt, "classic")
     assert len(figs) == 3 and all((tmp_path / f).stat().st_size > 1000 for f in figs)
     assert "within 1/2/3 sigma" in "".join(parts)
+
+
+@pytest.mark.parametrize("bad", [{"uncertainty_samples": 0}, {"uncertainty_samples": 10**6},
+                                 {"uncertainty_lidar_scale_sigma": -1.0},
+                                 {"uncertainty": "yes"}, {"uncertainty_max_pixels": 3}])
+def test_uncertainty_config_bounds(bad, tmp_path):
+    import json
+
+    from hndr_classic.errors import ConfigError
+    from hndr_classic.explicit.config import load_config
+
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        load_config(p)

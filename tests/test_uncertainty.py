@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hndr_classic.errors import HndrError
+from hndr_classic.explicit.config import ClassicConfig
 from hndr_classic.explicit.solver import edge_weights, laplacian
 from hndr_classic.explicit.uncertainty import (
     LevelSystem,
@@ -43,18 +44,26 @@ def test_block_pcg_solves_every_column():
     np.testing.assert_allclose(A @ X, B, atol=1e-7)
 
 
+def _rbmc_errors(curv, lam, wx, wy, exact, samples):
+    est = diag_inverse_rbmc(curv, lam, wx, wy, samples=samples, tol=1e-8, maxiter=5000, seed=3)
+    return np.abs(est / exact - 1.0), np.abs(np.sqrt(est / exact) - 1.0)
+
+
 def test_rbmc_matches_the_dense_inverse_diagonal():
     curv, wx, wy = _system()
     lam = 3.0
     exact = np.diag(np.linalg.inv((lam * laplacian(wx, wy)).toarray()
                                   + np.diag(curv.ravel()))).reshape(curv.shape)
-    est = diag_inverse_rbmc(curv, lam, wx, wy, samples=64, tol=1e-8, maxiter=5000, seed=3)
-    rel = np.abs(est / exact - 1.0)
-    rel_std = np.abs(np.sqrt(est / exact) - 1.0)
+    rel64, rel_std64 = _rbmc_errors(curv, lam, wx, wy, exact, 64)
     # measured at 64 samples: variance median 0.3 %, 90th percentile < 10 %; std 95th
     # percentile ~5 %, the weakly textured half (strong coupling) being the worst
-    assert np.median(rel) < 0.05 and np.percentile(rel, 90) < 0.10
-    assert np.percentile(rel_std, 95) < 0.10
+    assert np.median(rel64) < 0.05 and np.percentile(rel64, 90) < 0.10
+    assert np.percentile(rel_std64, 95) < 0.10
+    # at the default sample count (what every solve uses): std 95th percentile
+    # measured 0.066-0.081 over seeds 0-4 (16 samples gave 0.097-0.113)
+    n = ClassicConfig().uncertainty_samples
+    rel, rel_std = _rbmc_errors(curv, lam, wx, wy, exact, n)
+    assert np.median(rel) < 0.05 and np.percentile(rel_std, 95) < 0.10
     # the local part alone (1/A_ii) is overconfident wherever neighbours share information
     local = local_inverse_diag(curv, lam, wx, wy)
     assert np.all(local <= exact * (1 + 1e-9))

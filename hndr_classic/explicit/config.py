@@ -268,7 +268,7 @@ class ClassicConfig:
     pose_research: bool = True
     lidar_scale_sigma: float = 0.01
     uncertainty: bool = True
-    uncertainty_samples: int = 16
+    uncertainty_samples: int = 32
     uncertainty_max_pixels: int = 200_000
     uncertainty_lidar_scale_sigma: float = 0.0
 

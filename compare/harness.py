@@ -269,7 +269,8 @@ def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = 
     wall = time.perf_counter() - t0
     peak = _peak_rss_mb()  # before evaluation, which is not the method's memory
     save_result(out_npz, result)
-    metrics = evaluate_depth(bundle, result.depth, frames=eval_frames)
+    metrics = evaluate_depth(bundle, result.depth, frames=eval_frames,
+                             depth_std=getattr(result, "depth_std", None))
     return {
         "status": OK,
         **metrics,

@@ -163,6 +163,22 @@ def coverage_table(results: dict) -> list[str]:
     return _scene_table(results, _coverage_cell)
 
 
+def _uncertainty_cell(r: dict) -> str:
+    if r.get("gt_within_1sigma") is None:
+        return MISSING  # no depth_std, or no ground truth
+    return (f"{r['gt_within_1sigma']:.2f} / {r['gt_within_2sigma']:.2f} / "
+            f"{_fmt(r.get('gt_ause_mm'), 2)} / {r['gt_mae_drop20_pct']:.0f} %")
+
+
+def uncertainty_table(results: dict) -> list[str]:
+    """Per scene and method with ``depth_std``: share of pixels within 1 / 2 sigma,
+    AUSE (mm) and the MAE reduction after dropping the 20 % largest sigma (markdown
+    lines; empty when no finished run has an uncertainty)."""
+    if not any(r.get("gt_within_1sigma") is not None for r in results.get("runs", {}).values()):
+        return []
+    return _scene_table(results, _uncertainty_cell)
+
+
 def runtime_table(results: dict) -> list[str]:
     """Per scene and method: runtime and peak RSS (markdown lines)."""
     return _scene_table(results,
@@ -236,6 +252,13 @@ def render_table_md(results: dict) -> str:
     out += ["", "## Coverage", "", "Share of pixels the method defined: reference pixels "
             f"(PE) / valid ground-truth pixels (GT); {FLAG} below "
             f"{100 * COVERAGE_FLAG:.0f} %.", ""] + coverage_table(results)
+    unc = uncertainty_table(results)
+    if unc:
+        out += ["", "## Uncertainty (`depth_std`)", "",
+                "Share of ground-truth pixels with |z - z_gt| within 1 / 2 sigma (a "
+                "Gaussian gives 0.68 / 0.95), AUSE in mm (area between the "
+                "sparsification curve and its oracle), and the MAE reduction after "
+                "dropping the 20 % of pixels with the largest sigma.", ""] + unc
     out += ["", "## Runtime", "", "Method wall time (excluding bundle loading) / peak "
             "resident memory of the process that ran it.", ""] + runtime_table(results)
     for name in results.get("ablations", {}):

@@ -95,7 +95,12 @@ def test_table_md_layout(compared):
     assert "## Photometric error (paper Table 1 layout)" in text
     assert "## Ground-truth depth error" in text and "## Runtime" in text
     header = "| scene | " + " | ".join(wanted) + " |"
-    assert text.count(header) == 4  # PE, GT, coverage and runtime tables
+    # PE, GT, coverage, uncertainty (classic writes depth_std) and runtime tables
+    assert text.count(header) == 5
+    unc = text.split("## Uncertainty (`depth_std`)")[1].split("## Runtime")[0]
+    row = [c.strip() for c in unc.strip().splitlines()[-1].strip("|").split("|")]
+    assert row[wanted.index("classic") + 1].count("/") == 3  # only classic has one
+    assert row[wanted.index("zavg") + 1] == "\u2013"
     assert "## Coverage" in text
     gt_section = text.split("## Ground-truth depth error")[1].split("## Runtime")[0]
     row = [ln for ln in gt_section.splitlines() if ln.startswith("| tiny |")][0]

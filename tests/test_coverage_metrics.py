@@ -133,3 +133,15 @@ def test_bench_classic_without_ground_truth(bundle, tmp_path, capsys):
     assert row["zavg_pe_mse"] > 0 and row["classic_pe_mse"] > 0 and row["wall_s"] > 0
     assert "gt_pe_mse" not in row and row["meets_mae"] is None
     assert row["meets_pe"] in (True, False)
+
+
+def test_uncertainty_table_only_for_methods_with_depth_std():
+    from compare.tables import uncertainty_table
+
+    res = _results({"zavg": ZAVG, "classic": CLASSIC})
+    assert uncertainty_table(res) == [] and "## Uncertainty" not in render_table_md(res)
+    with_std = dict(CLASSIC, gt_within_1sigma=0.7012, gt_within_2sigma=0.9461,
+                    gt_ause_mm=0.4321, gt_mae_drop20_pct=35.4)
+    res = _results({"zavg": ZAVG, "classic": with_std})
+    assert _cells(uncertainty_table(res)) == ["\u2013", "0.70 / 0.95 / 0.43 / 35 %"]
+    assert "## Uncertainty (`depth_std`)" in render_table_md(res)

@@ -266,6 +266,55 @@ def reproject_small_angle_function() -> ca.Function:
     )
 
 
+def so3_exp_expr(w):
+    """Rodrigues' rotation of a (3, 1) rotation vector (non-zero: its norm is divided by)."""
+    theta = ca.sqrt(ca.dot(w, w))
+    S = skew_sx(w)
+    return ca.SX.eye(3) + ca.sin(theta) / theta * S + (1 - ca.cos(theta)) / theta**2 * ca.mtimes(S, S)
+
+
+@cache
+def rolling_project_function(iterations: int = 6) -> ca.Function:
+    """Rolling-shutter projection (:mod:`hndr_classic.geometry.rolling_shutter`) with
+    the implicit line solved by ``iterations`` unrolled fixed-point steps, and its
+    Jacobians w.r.t. the point, a left pose correction ``xi``, the velocity and the
+    readout time (casadi differentiates through the unrolled iteration, which at
+    convergence is the implicit-function derivative).
+
+    The line time is ``tau = (c + g . x) * readout`` (``g`` (2, 1), ``c`` (1, 1): the
+    line fraction minus ``s0`` is affine in the pixel).
+
+    ``(X (3,1), k (4,1), T (4,4), xi (6,1), nu (6,1), readout (1,1), g (2,1), c (1,1))
+    -> (pixel (2,1), d_X (2,3), d_xi (2,6), d_nu (2,6), d_readout (2,1))``
+    """
+    X = ca.SX.sym("X", 3)
+    k = ca.SX.sym("k", 4)
+    T = ca.SX.sym("T", 4, 4)
+    xi = ca.SX.sym("xi", 6)
+    nu = ca.SX.sym("nu", 6)
+    r = ca.SX.sym("readout", 1)
+    g = ca.SX.sym("g", 2)
+    c = ca.SX.sym("c", 1)
+    # first-order left correction: same derivative as [so3_exp(w) | v] at xi = 0
+    q0 = transform_expr(T, X)
+    q = q0 + ca.cross(xi[0:3], q0) + xi[3:6]
+
+    def at(tau):
+        return project_expr(ca.mtimes(so3_exp_expr(tau * nu[0:3]), q) + tau * nu[3:6], k)
+
+    tau = (c + ca.dot(g, project_expr(q, k))) * r
+    for _ in range(int(iterations)):
+        tau = (c + ca.dot(g, at(tau))) * r
+    pix = at(tau)
+    return ca.Function(
+        "rolling_project", [X, k, T, xi, nu, r, g, c],
+        [pix, ca.jacobian(pix, X), ca.jacobian(pix, xi), ca.jacobian(pix, nu),
+         ca.jacobian(pix, r)],
+        ["X", "k", "T", "xi", "nu", "readout", "g", "c"],
+        ["pixel", "d_X", "d_xi", "d_nu", "d_readout"],
+    )
+
+
 def mapped(fn: ca.Function, n: int, parallelization: str = "serial") -> ca.Function:
     """``fn.map(n)``: evaluate a single-point function on ``n`` points at once.
 

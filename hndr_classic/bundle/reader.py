@@ -160,6 +160,13 @@ class Bundle:
     gt_depth : (H, W) float32 or None
     gt_T_cam_from_world : (N, 4, 4) float64 or None
     scene_name : str or None
+    gt_readout_s : float or None
+        True rolling-shutter readout time of a synthetic bundle (0 = global shutter).
+    readout_axis, pose_line : str or None
+        The readout direction and the line of the stored pose, where the bundle
+        says (``hndr_classic.geometry.rolling_shutter``); real bundles don't.
+    motion_model : str or None
+        The synthetic hand-motion model (``brownian`` or ``smooth``).
     masked_depth_pixels : int
         How many depth pixels were masked on load.
     """
@@ -177,6 +184,10 @@ class Bundle:
         self.gt_depth: np.ndarray | None = None
         self.gt_T_cam_from_world: np.ndarray | None = None
         self.scene_name: str | None = None
+        self.gt_readout_s: float | None = None
+        self.readout_axis: str | None = None
+        self.pose_line: str | None = None
+        self.motion_model: str | None = None
         self.masked_depth_pixels = 0
         self.T_cam_from_world = np.stack(
             [opencv_from_arkit(info.world_to_camera) for info in infos]
@@ -431,7 +442,35 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         if sn.dtype.kind not in "US" or sn.shape != ():
             raise BundleError(f"scene_name: expected a 0-d string, got {sn.dtype} {sn.shape}")
         bundle.scene_name = str(sn.item() if sn.dtype.kind == "U" else sn.item().decode())
+    _load_capture_metadata(reader, bundle)
     return bundle
+
+
+def _string_key(reader: NpzReader, key: str, allowed) -> str:
+    sn = reader.array(key)
+    if sn.dtype.kind not in "US" or sn.shape != ():
+        raise BundleError(f"{key}: expected a 0-d string, got {sn.dtype} {sn.shape}")
+    value = str(sn.item() if sn.dtype.kind == "U" else sn.item().decode())
+    if value not in allowed:
+        raise BundleError(f"{key}: expected one of {', '.join(allowed)}, got {value!r}")
+    return value
+
+
+def _load_capture_metadata(reader: NpzReader, bundle: Bundle) -> None:
+    """Optional synthetic-capture keys (docs/synthetic-bundles.md); absent in real bundles."""
+    from hndr_classic.geometry.rolling_shutter import POSE_LINES, READOUT_AXES
+
+    if "gt_readout_s" in reader:
+        r = reader.array("gt_readout_s")
+        if r.dtype.kind != "f" or r.shape != () or not np.isfinite(r) or float(r) < 0:
+            raise BundleError(f"gt_readout_s: expected a finite 0-d float >= 0, got {r!r}")
+        bundle.gt_readout_s = float(r)
+    if "readout_axis" in reader:
+        bundle.readout_axis = _string_key(reader, "readout_axis", READOUT_AXES)
+    if "pose_line" in reader:
+        bundle.pose_line = _string_key(reader, "pose_line", tuple(POSE_LINES))
+    if "motion_model" in reader:
+        bundle.motion_model = _string_key(reader, "motion_model", ("brownian", "smooth"))
 
 
 def require_parallax(bundle: Bundle, frames=None, min_baseline_mm: float = 0.05) -> float:

@@ -63,6 +63,7 @@ def write_bundle(
     scene_name: str | None = None,
     info_only: bool = False,
     progress=None,
+    extra: dict | None = None,
 ) -> int:
     """Write a bundle atomically, streaming frames.
 
@@ -81,6 +82,9 @@ def write_bundle(
         Write a pose-only ``info_bundle.npz`` (``info_i`` and ``num_frames``).
     progress : callable, optional
         Called with the frame index after each frame is written.
+    extra : dict str -> array, optional
+        Further optional extension keys (the synthetic bundles' capture metadata:
+        ``gt_readout_s``, ``readout_axis``, ``pose_line``, ``motion_model``).
 
     Returns
     -------
@@ -117,4 +121,11 @@ def write_bundle(
                 _write_member(zf, "gt_world_to_camera", g)
             if scene_name is not None:
                 _write_member(zf, "scene_name", np.array(str(scene_name)))
+            for key, value in (extra or {}).items():
+                if key in _RESERVED or key.startswith(("img_", "depth_", "conf_", "info_")):
+                    raise BundleError(f"{key}: an extra key may not replace a bundle key")
+                _write_member(zf, key, np.asarray(value))
     return n
+
+
+_RESERVED = ("num_frames", "gt_depth", "gt_world_to_camera", "scene_name")

@@ -36,15 +36,14 @@ from hndr_classic.geometry.camera import (
 from hndr_classic.geometry.pose import invert_rigid
 from hndr_classic.synth.config import FPS, SynthConfig
 from hndr_classic.synth.lidar import bias_field, simulate_lidar
-from hndr_classic.synth.render import View, render_image
+from hndr_classic.synth.motion import Trajectory, make_trajectory
+from hndr_classic.synth.render import View, render_image, render_pixels
 from hndr_classic.synth.scenes import get_scene
 from hndr_classic.synth.tracking import apply_tracking_error
 from hndr_classic.synth.shake import (
     euler_from_world_pose,
     poses_from_shake,
     random_rigid,
-    shake_steps,
-    simulate_shake,
     world_pose_from_view,
 )
 
@@ -77,6 +76,10 @@ class BundlePlan:
         Poses written to ``info_i``: the true poses under the config's tracking
         error (:mod:`hndr_classic.synth.tracking`).
     T_scene_from_world : (4, 4) float64 array
+    trajectory : Trajectory
+        The true camera path relative to frame 0 (continuous time).
+    T_ref_from_world : (4, 4) float64 array
+        Frame 0's true pose (the trajectory's origin).
     """
 
     config: SynthConfig
@@ -86,10 +89,29 @@ class BundlePlan:
     T_true: np.ndarray
     T_stored: np.ndarray
     T_scene_from_world: np.ndarray
+    trajectory: Trajectory | None = None
+    T_ref_from_world: np.ndarray | None = None
 
     def T_cam_from_scene(self, i: int) -> np.ndarray:
         """True pose of frame ``i`` relative to the scene frame, (4, 4)."""
         return self.T_true[i] @ invert_rigid(self.T_scene_from_world)
+
+    def T_line_from_scene(self, i: int, tau: float) -> np.ndarray:
+        """True pose of the line of frame ``i`` exposed ``tau`` s after its stored
+        pose's time (the trajectory at ``i / FPS + tau``), (4, 4)."""
+        assert self.trajectory is not None and self.T_ref_from_world is not None
+        c, r = self.trajectory.at(np.array([i / FPS + tau]))
+        T = poses_from_shake(self.T_ref_from_world, c, r)[0]
+        return T @ invert_rigid(self.T_scene_from_world)
+
+    @property
+    def shutter(self):
+        """The :class:`~hndr_classic.geometry.rolling_shutter.RollingShutter` the
+        images are rendered with."""
+        from hndr_classic.geometry.rolling_shutter import RollingShutter
+
+        c = self.config
+        return RollingShutter(c.readout_ms * 1e-3, self.image_shape, c.readout_axis, c.pose_line)
 
 
 def _float32_exact(T: np.ndarray) -> np.ndarray:
@@ -117,14 +139,15 @@ def plan_bundle(config: SynthConfig) -> BundlePlan:
     T_ref_from_scene = random_rigid(rng_world, np.radians(0.15), 0.002)
     T_scene_from_world = invert_rigid(T_ref_from_scene) @ T_ref_from_world
 
-    step_m, step_rad = shake_steps(config.shake_baseline_mm, config.tremor_deg)
-    centres, rotvecs = simulate_shake(config.num_frames, _rng(config.seed, _STREAM_SHAKE),
-                                      step_m, step_rad)
+    traj = make_trajectory(config.motion, config.num_frames, _rng(config.seed, _STREAM_SHAKE),
+                           config.shake_baseline_mm, config.tremor_deg, FPS)
+    centres, rotvecs = traj.at(np.arange(config.num_frames) / FPS)
     T_true = _float32_exact(poses_from_shake(T_ref_from_world, centres, rotvecs))
     T_stored = apply_tracking_error(
         T_true, config.tracking, _rng(config.seed, _STREAM_POSE_SCALE),
         _rng(config.seed, _STREAM_POSE_DRIFT), _rng(config.seed, _STREAM_POSE_NOISE))
-    return BundlePlan(config, (H, W), K_land, K, T_true, T_stored, T_scene_from_world)
+    return BundlePlan(config, (H, W), K_land, K, T_true, T_stored, T_scene_from_world,
+                      traj, T_ref_from_world)
 
 
 def frame_info(plan: BundlePlan, i: int) -> dict:
@@ -145,8 +168,38 @@ def frame_info(plan: BundlePlan, i: int) -> dict:
     }
 
 
+def readout_bands(plan: BundlePlan) -> list[tuple[slice, float]]:
+    """The bands of lines a rolling-shutter frame is ray cast in.
+
+    Returns
+    -------
+    bands : list of (slice, tau)
+        ``slice`` of the pixel coordinate along the readout axis (columns for
+        ``u_*``, rows for ``v_*``) and the band's centre time relative to the stored
+        pose (s). Empty for a global shutter.
+    """
+    cfg = plan.config
+    if cfg.readout_ms <= 0:
+        return []
+    sh = plan.shutter
+    H, W = plan.image_shape
+    n = W if cfg.readout_axis[0] == "u" else H
+    b = cfg.readout_band_px
+    out = []
+    for s in range(0, n, b):
+        e = min(s + b, n)
+        centre = 0.5 * (s + e - 1)
+        px = np.array([centre, 0.0]) if cfg.readout_axis[0] == "u" else np.array([0.0, centre])
+        out.append((slice(s, e), float(sh.offset(px))))
+    return out
+
+
 def render_true_view(plan: BundlePlan, i: int) -> View:
-    """Noise-free ray-cast colour and depth of frame ``i`` from its true pose.
+    """Noise-free ray-cast colour and depth of frame ``i`` from its true pose(s).
+
+    With a rolling shutter (``config.readout_ms > 0``) every band of
+    :func:`readout_bands` is ray cast from the true pose at its own time, so
+    ``depth`` is the camera z in each pixel's own line camera.
 
     Returns
     -------
@@ -154,7 +207,24 @@ def render_true_view(plan: BundlePlan, i: int) -> View:
         ``rgb`` (H, W, 3) float32 in 0..255, ``depth`` (H, W) float32 metres.
     """
     scene = get_scene(plan.config.scene, plan.config.scale)
-    return render_image(scene, plan.K, plan.T_cam_from_scene(i), plan.image_shape)
+    bands = readout_bands(plan)
+    if not bands:
+        return render_image(scene, plan.K, plan.T_cam_from_scene(i), plan.image_shape)
+    H, W = plan.image_shape
+    rgb = np.empty((H, W, 3), np.float32)
+    depth = np.empty((H, W), np.float32)
+    cols = plan.config.readout_axis[0] == "u"
+    for sl, tau in bands:
+        if cols:
+            v, u = np.mgrid[0:H, sl]
+        else:
+            v, u = np.mgrid[sl, 0:W]
+        pixels = np.stack([u, v], axis=-1).astype(np.float64)
+        view = render_pixels(scene, plan.K, plan.T_line_from_scene(i, tau), pixels)
+        idx = (slice(None), sl) if cols else (sl, slice(None))
+        rgb[idx] = view.rgb
+        depth[idx] = view.depth
+    return View(rgb, depth)
 
 
 def _to_uint8(rgb: np.ndarray, rng: np.random.Generator, sigma_dn: float) -> np.ndarray:
@@ -208,8 +278,9 @@ def render_bundle(config: SynthConfig, path=None, *,
     -------
     path : Path
         The bundle, with extension keys ``gt_depth`` (true frame-0 depth at image
-        resolution), ``gt_world_to_camera`` (true ARKit view matrices) and
-        ``scene_name``.
+        resolution), ``gt_world_to_camera`` (true ARKit view matrices),
+        ``scene_name``, ``gt_readout_s`` (true readout time, 0 for a global
+        shutter), ``readout_axis``, ``pose_line`` and ``motion_model``.
     """
     path = Path(path) if path is not None else default_path(config)
     plan = plan_bundle(config)
@@ -229,9 +300,13 @@ def render_bundle(config: SynthConfig, path=None, *,
         gt_world_to_camera=arkit_from_opencv(plan.T_true).astype(np.float32),
         scene_name=config.scene,
         progress=progress,
+        extra={"gt_readout_s": np.array(config.readout_ms * 1e-3),
+               "readout_axis": np.array(config.readout_axis),
+               "pose_line": np.array(config.pose_line),
+               "motion_model": np.array(config.motion)},
     )
     return path
 
 
-__all__ = ["BundlePlan", "plan_bundle", "render_bundle", "render_true_view", "frame_info",
+__all__ = ["BundlePlan", "plan_bundle", "readout_bands", "render_bundle", "render_true_view", "frame_info",
            "make_frame", "default_path"]

@@ -57,6 +57,22 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="per-axis position drift after 2 s (mm, default %(default)s)")
     g.add_argument("--pose-drift-deg", type=float, default=d.pose_drift_deg,
                    help="per-axis orientation drift after 2 s (degrees, default %(default)s)")
+    c = p.add_argument_group(
+        "hand motion and shutter",
+        "defaults: the Brownian shake and a global shutter (docs/synthetic-bundles.md)")
+    c.add_argument("--motion", choices=("brownian", "smooth"), default="brownian",
+                   help="hand-motion model: brownian per-frame steps, or smooth drift "
+                        "plus 8-12 Hz tremor (default %(default)s)")
+    c.add_argument("--readout-ms", type=float, default=0.0,
+                   help="rolling-shutter readout time, first line to last (ms; 0 = global "
+                        "shutter, the default; iPhone-class sensors: 10-30)")
+    c.add_argument("--readout-axis", default="u_desc",
+                   help="line direction: u_desc (portrait columns from the right, a "
+                        "portrait phone; default), u_asc, v_asc (rows top down), v_desc")
+    c.add_argument("--pose-line", choices=("middle", "first"), default="middle",
+                   help="which line the stored pose refers to (default %(default)s)")
+    c.add_argument("--readout-band-px", type=int, default=4,
+                   help="lines ray cast at one pose (default %(default)s)")
     p.add_argument("--out", required=True, help="output .npz path")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -103,6 +119,11 @@ def run(args: argparse.Namespace) -> int:
         pose_scale_pct=args.pose_scale_pct,
         pose_drift_mm=args.pose_drift_mm,
         pose_drift_deg=args.pose_drift_deg,
+        motion=args.motion,
+        readout_ms=args.readout_ms,
+        readout_axis=args.readout_axis,
+        pose_line=args.pose_line,
+        readout_band_px=args.readout_band_px,
     )
     if args.exact_poses:
         config = config.with_exact_poses()
@@ -122,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
             f"{config.scene}: {b.num_frames} frames {H}x{W}, max baseline {base_mm:.2f} mm, "
             f"depth {np.nanmin(gt):.3f}-{np.nanmax(gt):.3f} m, rendered in {elapsed:.1f} s"
         )
+        shutter = (f"rolling shutter {config.readout_ms:g} ms ({config.readout_axis}, "
+                   f"pose at the {config.pose_line} line)" if config.readout_ms > 0
+                   else "global shutter")
+        print(f"motion: {config.motion}, {shutter}")
         if not config.tracking.is_exact:
             err = relative_pose_errors(relative_poses(b.T_cam_from_world),
                                        relative_poses(b.gt_T_cam_from_world))

@@ -62,6 +62,21 @@ class SynthConfig:
         Per-pixel, per-frame Gaussian noise of the phone depth (mm).
     lidar_bias_mm : float
         Amplitude of the smooth low-frequency phone-depth bias (mm).
+    motion : str
+        Hand-motion model, ``"brownian"`` (the default: per-frame independent steps)
+        or ``"smooth"`` (drift plus 8-12 Hz tremor), :mod:`hndr_classic.synth.motion`.
+    readout_ms : float
+        Rolling-shutter readout time (ms, first line to last); 0 renders a global
+        shutter (every pixel at the frame's pose).
+    readout_axis : str
+        Which way the lines run, :data:`hndr_classic.geometry.rolling_shutter.READOUT_AXES`;
+        default ``"u_desc"``: portrait columns from ``u = W - 1`` to 0, as a portrait
+        phone reads its landscape sensor rows.
+    pose_line : str
+        The line whose pose is stored (``"middle"`` or ``"first"``).
+    readout_band_px : int
+        Lines ray cast at one pose (a band of this many columns/rows, posed at its
+        centre time): the time error is at most half a band's line time.
     """
 
     scene: str
@@ -79,6 +94,11 @@ class SynthConfig:
     lidar_blur_px: float = 3.0
     lidar_noise_mm: float = 1.0
     lidar_bias_mm: float = 3.0
+    motion: str = "brownian"
+    readout_ms: float = 0.0
+    readout_axis: str = "u_desc"
+    pose_line: str = "middle"
+    readout_band_px: int = 4
 
     def __post_init__(self) -> None:
         # Imported here: the scene registry imports heavy modules.
@@ -104,6 +124,7 @@ class SynthConfig:
             "pose_noise_mm", "pose_noise_deg", "pose_scale_pct", "pose_drift_mm",
             "pose_drift_deg", "shake_baseline_mm", "tremor_deg",
             "image_noise_dn", "lidar_blur_px", "lidar_noise_mm", "lidar_bias_mm",
+            "readout_ms",
         ):
             value = getattr(self, name)
             try:
@@ -113,6 +134,23 @@ class SynthConfig:
             if not ok:
                 raise ConfigError(f"{name}: must be a finite number >= 0, got {value!r}")
 
+        from hndr_classic.geometry.rolling_shutter import POSE_LINES, READOUT_AXES
+        from hndr_classic.synth.motion import MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise ConfigError(f"motion: expected one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if self.readout_axis not in READOUT_AXES:
+            raise ConfigError(f"readout_axis: expected one of {', '.join(READOUT_AXES)}, "
+                              f"got {self.readout_axis!r}")
+        if self.pose_line not in POSE_LINES:
+            raise ConfigError(f"pose_line: expected one of {', '.join(POSE_LINES)}, "
+                              f"got {self.pose_line!r}")
+        if isinstance(self.readout_band_px, bool) \
+                or not isinstance(self.readout_band_px, numbers.Integral) \
+                or self.readout_band_px < 1:
+            raise ConfigError(
+                f"readout_band_px: must be a positive integer, got {self.readout_band_px!r}")
+        object.__setattr__(self, "readout_band_px", int(self.readout_band_px))
         _ = self.tracking  # validates the tracking-error fields
 
     @property

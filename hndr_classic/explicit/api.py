@@ -302,8 +302,40 @@ def _load(bundle: Bundle, plan: _Plan, request: RefineRequest) -> _Run:
         K_ref, K_qry, cfg.pose_sigma_rot_deg, cfg.pose_sigma_abs_mm, cfg.pose_sigma_rel,
         cfg.pose_robust_k)
     run = _Run(plan, bundle, zlow, cache, poses, bar)
+    if cfg.rolling_shutter:
+        poses.rolling = _rolling_state(run)
     run.timings.update(zavg_seconds=t_zavg, load_seconds=t_load, pose_seconds=0.0)
     return run
+
+
+def _rolling_state(run: _Run):
+    """The rolling-shutter state (``hndr_classic/explicit/rolling.py``) of a run."""
+    from hndr_classic.explicit.rolling import RollingState
+
+    cfg, bundle = run.cfg, run.bundle
+    assert bundle.image_shape is not None
+    state = RollingState(
+        cfg.readout_ms * 1e-3, cfg.readout_ms * 1e-3, cfg.readout_sigma_ms * 1e-3,
+        cfg.estimate_readout, bundle.image_shape, cfg.readout_axis, cfg.pose_line,
+        np.asarray(bundle.timestamps, np.float64),
+        {i: bundle.T_qry_from_ref(i) for i in range(bundle.num_frames)})
+    # the query pixel's line is looked up at the phone depth (module docstring)
+    state.depth_hints = {lv: run.z_lidar(lv).astype(np.float32)
+                         for lv in range(len(run.plan.shapes))}
+    return state
+
+
+def _readout_round(run: _Run, pp: LevelProblem, lv: int, z: np.ndarray, var: float,
+                   indices) -> None:
+    """Gauss-Newton steps on the readout time after a pose round (fixed depth, poses)."""
+    from hndr_classic.explicit.rolling import readout_step
+
+    state = run.poses.rolling
+    if state is None or not state.estimate or run.cfg.readout_iterations == 0:
+        return
+    frames = [run.plan.qry[k] for k in indices]
+    readout_step(pp, lambda: run.poses.geometries(frames, lv), z, var, state,
+                 run.cfg.readout_iterations)
 
 
 def _pose_problem(problem: LevelProblem, blur_px: float) -> LevelProblem:
@@ -353,6 +385,7 @@ def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indice
         pp._rays.clear()
         run.bar.update(cfg.pose_iterations + 1)
     run.poses.renormalise_path_scale(scale_before)
+    _readout_round(run, pp, lv, z, var, indices)
     problem.frames = run.poses.geometries(run.plan.qry, lv)
     problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
     run.pose_log.append({"level": lv, "shape": list(problem.shape),
@@ -512,6 +545,14 @@ def _level_loop(run: _Run):
         state, _, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
                                     frames=[problem.frames[k] for k in idx], bar=run.bar,
                                     init_c=init_c)
+        if run.poses.rolling is not None and lv > _pose_level(plan.shapes, cfg):
+            # the readout time on the coarser levels too: each level's depth then
+            # adapts to it before the next estimate (at the pose level alone, the
+            # alternation with a depth fitted under the prior's value was slow)
+            _readout_round(run, problem, lv, state.depth().astype(np.float32),
+                           pose_step.residual_variance(problem), idx)
+            problem.frames = run.poses.geometries(plan.qry, lv)
+            problem._rays.clear()
         if run.pose_level(lv):
             # the depth under the stored poses shows their path scale against the
             # LiDAR; then alternate per-frame poses, depth, and the gauge
@@ -567,6 +608,9 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
         "pose_steps_rejected": sum(fp.rejected for fp in run.poses.frames.values()),
         **{k: v for k, v in run.timings.items() if k != "search_seconds"},
     }
+    if run.poses.rolling is not None:
+        extras["readout_ms"] = run.poses.rolling.readout_s * 1e3
+        extras["readout_history"] = run.poses.rolling.history
     out_cfg = cfg.to_dict()
     out_cfg["frames_used"] = len(plan.qry)
     return DepthResult(depth, conf.astype(np.float32), "classic",

@@ -195,6 +195,29 @@ class ClassicConfig:
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
         phone time-of-flight depth at tabletop range, not measured here).
+    rolling_shutter : bool
+        Model the rolling shutter (``hndr_classic/explicit/rolling.py``): every line
+        of every frame, the reference included, is projected from its own pose, the
+        frame's pose moved along its velocity for the line's time. ``False`` is a
+        global shutter (every pixel at the stored pose).
+    readout_ms : float
+        Readout time (first line to last, ms): the start and the prior mean when it
+        is estimated, the value used when it is not.
+    readout_sigma_ms : float
+        Prior standard deviation of the readout time (ms); iPhone-class sensors read
+        out in roughly 10-30 ms (the default prior, 20 +- 10 ms, spans that at one
+        sigma, weak enough for the data to pull a global-shutter bundle to 0).
+    estimate_readout : bool
+        Estimate the readout time from the data (one unknown per bundle, after each
+        pose round); ``False`` fixes it at ``readout_ms``.
+    readout_iterations : int
+        Gauss-Newton steps on the readout time per pose round.
+    readout_axis : str
+        Line direction in the images
+        (:data:`hndr_classic.geometry.rolling_shutter.READOUT_AXES`); ``u_desc``
+        (portrait columns from ``u = W - 1`` down, a portrait phone) by default.
+    pose_line : str
+        Line the stored pose refers to: ``middle`` (default) or ``first``.
     """
 
     patch_size: int = 11
@@ -250,6 +273,13 @@ class ClassicConfig:
     pose_blur_px: float = 2.0
     pose_research: bool = True
     lidar_scale_sigma: float = 0.01
+    rolling_shutter: bool = False
+    readout_ms: float = 20.0
+    readout_sigma_ms: float = 10.0
+    estimate_readout: bool = True
+    readout_iterations: int = 2
+    readout_axis: str = "u_desc"
+    pose_line: str = "middle"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -260,18 +290,21 @@ _CHOICES = {
     "lidar_init": ("zavg", "constant_1m"),
     "lidar_target": ("search", "zavg"),
     "linear_solver": ("cg", "amg", "direct"),
+    "readout_axis": ("u_desc", "u_asc", "v_asc", "v_desc"),
+    "pose_line": ("middle", "first"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
-             "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas"}
+             "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas",
+             "readout_sigma_ms"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
-           "search_min_range_m", "pose_blur_px"}
+           "search_min_range_m", "pose_blur_px", "readout_ms"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
             "pose_max_level_pixels": 0, "pose_refit_iterations": 0,
-            "pose_rounds": 1}
+            "pose_rounds": 1, "readout_iterations": 0}
 
 #: Upper bounds: beyond them a value is a typo or an attack (iterations 1e9, a patch
 #: of 10^6 pixels, weights of 1e308), which would run for days or exhaust memory.
@@ -290,7 +323,8 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "pose_robust_k": 1e6, "pose_iterations": 100, "pose_max_level_pixels": 1_000_000_000,
         "pose_refit_iterations": 1000, "pose_rounds": 20, "pose_blur_px": 20.0,
         "search_window_sigmas": 100.0,
-        "lidar_scale_sigma": 1.0}
+        "lidar_scale_sigma": 1.0, "readout_ms": 1000.0, "readout_sigma_ms": 1000.0,
+        "readout_iterations": 100}
 #: Most entries of ``iterations`` and largest entry.
 _MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
 

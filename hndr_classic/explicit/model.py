@@ -77,6 +77,13 @@ class FrameGeometry:
             out.append(a.astype(np.float32))
         return out
 
+    def maps(self, rays):
+        """``(a0, a1, a2, k0, k1, k2)`` from :meth:`rays`: per-pixel ``k`` maps where the
+        rays carry them (a rolling-shutter geometry), else this frame's constant ``k``."""
+        if len(rays) == 6:
+            return tuple(rays)
+        return tuple(rays) + tuple(np.float32(x) for x in self.k)
+
     def warp(self, z: np.ndarray, rays=None):
         """Query pixel and its depth derivative for every reference pixel.
 
@@ -95,8 +102,7 @@ class FrameGeometry:
         front : (H, W) bool array
             ``h2 > 0`` (in front of the query camera).
         """
-        a0, a1, a2 = rays if rays is not None else self.rays(z.shape)
-        k0, k1, k2 = (np.float32(x) for x in self.k)
+        a0, a1, a2, k0, k1, k2 = self.maps(rays if rays is not None else self.rays(z.shape))
         h2 = z * a2 + k2
         front = h2 > 1e-6
         inv = 1.0 / np.where(front, h2, np.float32(1.0))

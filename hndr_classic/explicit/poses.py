@@ -45,6 +45,7 @@ scale, photometry the shape", with the stored path as a weak second opinion.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -172,12 +173,20 @@ class PoseSet:
     K_ref_levels: list
     K_qry_levels: dict
     scale_history: list = field(default_factory=list)
+    #: :class:`~hndr_classic.explicit.rolling.RollingState` when the rolling-shutter
+    #: model is on (its geometries give every line its own pose), else None.
+    rolling: Any = None
 
     def geometry(self, index: int, level: int) -> FrameGeometry:
+        if self.rolling is not None:
+            return self.rolling.geometry(index, self.K_ref_levels[level], self.frames[index].T,
+                                         self.K_qry_levels[index][level], level)
         return FrameGeometry.from_pose(index, self.K_ref_levels[level], self.frames[index].T,
                                        self.K_qry_levels[index][level])
 
     def geometries(self, indices, level: int) -> list[FrameGeometry]:
+        if self.rolling is not None:  # velocities follow the current poses
+            self.rolling.refresh_velocities({i: fp.T for i, fp in self.frames.items()})
         return [self.geometry(i, level) for i in indices]
 
     def scale_translations(self, factor: float, move_prior: bool = True) -> None:
@@ -303,8 +312,7 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     img = problem.get_image(fg.index) if image is None else image
     z = np.asarray(z, np.float32)
     # fresh rays, not the problem's cache: they change with every rotation step
-    a0, a1, a2 = fg.rays(problem.shape)
-    k0, k1, k2 = (np.float32(x) for x in fg.k)
+    a0, a1, a2, k0, k1, k2 = fg.maps(fg.rays(problem.shape))
     h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
     front = h2 > 1e-6
     inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)

@@ -1,0 +1,336 @@
+"""Rolling shutter in the explicit solver: line-time warps, velocities, readout time.
+
+Model (docs/explicit-solver.md, "Rolling shutter"; the geometry is
+:mod:`hndr_classic.geometry.rolling_shutter`): line ``l`` of frame ``i`` is exposed
+``tau = (l / L - s0) * readout`` after the frame's stored pose, at the pose
+``E(tau nu_i) @ T_i`` with the frame's velocity ``nu_i = (omega, v)``. The depth map
+is the depth of each reference pixel in its own line camera.
+
+Warp of a reference pixel ``x`` (ray ``d = K_r^-1 x~``, line time ``tau_r``) at depth
+``z`` into query ``q`` (line time ``tau_q``): to first order in ``tau`` (the motion
+during one readout is ~1e-4 rad and ~0.1 mm, so the second-order terms are ~1e-8)
+
+    p_0  = z (d - tau_r w_r x d) - tau_r v_r          (reference line -> stored ref camera)
+    p_q  = R p_0 + t                                  (T_qry_from_ref, the refined pose)
+    p_ql = p_q + tau_q (w_q x p_q + v_q)              (stored query camera -> its line)
+
+so the query pixel is still ``h = z a(x) + k(x)`` with per-pixel ``a`` and ``k``
+(:class:`RollingFrameGeometry`): the depth solver's warp, its depth derivative and
+the pose Jacobians keep their form. ``tau_q`` is the line time of the query pixel,
+which depends on where the pixel lands: it is evaluated once per geometry at a depth
+hint (``Z_avg``; a 5 mm depth error moves the query pixel by ~0.1 px at 480x360,
+i.e. its line time by 4 us, negligible), starting from ``tau_r``.
+
+Velocities (:func:`frame_velocities`) are not free unknowns here: each frame's
+velocity is the derivative of the *current* (refined) relative-pose path at its
+timestamp, from a local cubic fit over up to two neighbours on each side (one side
+for the first and last frames), refreshed whenever the geometries are rebuilt. A
+free velocity per frame would be confounded with the readout time (only the
+products ``tau nu`` enter the images) and, for the part common to all frames, with
+the reference's own distortion; tying velocities to the pose path makes the
+readout time identifiable: the rolling-shutter distortion must agree with how fast
+the refined poses move between frames.
+
+Readout time (:func:`readout_step`): one unknown per bundle with a Gaussian prior
+(``readout_ms``, ``readout_sigma_ms``), estimated by Gauss-Newton steps on the
+photometric objective at fixed depth and poses after each pose round (the derivative
+of every warped pixel w.r.t. the readout is taken by a forward difference of the
+warp, which is affine in the readout to first order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hndr_classic.explicit.model import FrameGeometry, LevelProblem, robust_rho, robust_weight
+from hndr_classic.geometry.pose import invert_rigid, so3_log
+from hndr_classic.geometry.rolling_shutter import RollingShutter
+
+
+# ------------------------------------------------------------------- velocities
+def _log_motion(D: np.ndarray) -> np.ndarray:
+    """``(omega, v)`` of ``D = [R | v]`` in the first-order map ``E`` of the model."""
+    return np.concatenate([so3_log(D[:3, :3]), D[:3, 3]])
+
+
+def frame_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
+                     frames=None) -> dict[int, np.ndarray]:
+    """Velocity ``(omega, v)`` of each frame in its own camera frame.
+
+    Parameters
+    ----------
+    T_rel : dict frame -> (4, 4) array
+        ``T_i_from_ref`` of every frame of the path (frame 0: identity).
+    timestamps : (N,) array
+        Seconds.
+    frames : iterable of int, optional
+        Frames to return (default all of ``T_rel``).
+
+    Returns
+    -------
+    velocities : dict frame -> (6,) float64 array
+        rad/s then m/s. From a least-squares polynomial ``xi_j = nu dt + ...`` through
+        the motions ``xi_j = log(T_j T_i^-1)`` to up to two neighbours on each side
+        (degree ``min(3, count)``: a 4th-order central difference inside). Frames
+        with no neighbour get zero.
+    """
+    idx = sorted(T_rel)
+    out = {}
+    for i in (idx if frames is None else frames):
+        pos = idx.index(i)
+        nb = [j for j in idx[max(0, pos - 2): pos + 3] if j != i]
+        if len(nb) < 2 and len(idx) > 2:    # an end frame: two on the one side
+            nb = [j for j in idx[max(0, pos - 3): pos + 4] if j != i][:3]
+        if not nb:
+            out[i] = np.zeros(6)
+            continue
+        Ti_inv = invert_rigid(T_rel[i])
+        dt = np.array([timestamps[j] - timestamps[i] for j in nb])
+        xi = np.stack([_log_motion(T_rel[j] @ Ti_inv) for j in nb])
+        deg = min(3, len(nb))
+        A = np.stack([dt ** (p + 1) for p in range(deg)], axis=1)
+        coef, *_ = np.linalg.lstsq(A, xi, rcond=None)
+        out[i] = coef[0]
+    return out
+
+
+# ------------------------------------------------------------------- geometry
+@dataclass
+class RollingFrameGeometry(FrameGeometry):
+    """:class:`FrameGeometry` with per-pixel ``a`` and ``k`` (module docstring).
+
+    ``M`` and ``k`` are the global-shutter (stored-line) values; :meth:`rays` gives
+    the six per-pixel maps ``(a0, a1, a2, k0, k1, k2)`` that ``warp`` uses.
+    """
+
+    K_ref: np.ndarray = field(default_factory=lambda: np.eye(3))
+    K_qry: np.ndarray = field(default_factory=lambda: np.eye(3))
+    T: np.ndarray = field(default_factory=lambda: np.eye(4))
+    nu_ref: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    nu_qry: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    shutter: RollingShutter | None = None
+    depth_hint: np.ndarray | None = None
+
+    def line_times(self, shape) -> tuple[np.ndarray, np.ndarray]:
+        """``tau`` per column and per row of a level grid (via full-resolution pixels)."""
+        assert self.shutter is not None
+        H, W = shape
+        Hf, Wf = self.shutter.shape
+        u = (np.arange(W) + 0.5) * (Wf / W) - 0.5
+        v = (np.arange(H) + 0.5) * (Hf / H) - 0.5
+        tu = self.shutter.offset(np.stack([u, np.zeros_like(u)], -1))
+        tv = self.shutter.offset(np.stack([np.zeros_like(v), v], -1))
+        return tu, tv
+
+    def _tau(self, shape, uq: np.ndarray | None = None, vq: np.ndarray | None = None):
+        """Line times of reference pixels (``uq``/``vq`` None) or of query pixels."""
+        assert self.shutter is not None
+        H, W = shape
+        Hf, Wf = self.shutter.shape
+        if uq is None or vq is None:
+            tu, tv = self.line_times(shape)
+            if self.shutter.axis[0] == "u":
+                return np.broadcast_to(tu[None, :], (H, W))
+            return np.broadcast_to(tv[:, None], (H, W))
+        px = np.stack([(uq + 0.5) * (Wf / W) - 0.5, (vq + 0.5) * (Hf / H) - 0.5], -1)
+        return self.shutter.offset(px)
+
+    def rays(self, shape):
+        """``(a0, a1, a2, k0, k1, k2)``: six (H, W) float32 maps (module docstring)."""
+        H, W = shape
+        f32 = np.float32
+        Kr_inv = np.linalg.inv(np.asarray(self.K_ref, np.float64))
+        u = np.arange(W, dtype=np.float64)[None, :]
+        v = np.arange(H, dtype=np.float64)[:, None]
+        d = [(Kr_inv[r, 0] * u + Kr_inv[r, 1] * v + Kr_inv[r, 2]).astype(f32) for r in range(3)]
+        tr = np.ascontiguousarray(self._tau(shape), f32)
+        wr, vr = self.nu_ref[:3], self.nu_ref[3:]
+        # d' = d - tau_r (w_r x d)
+        dp = [d[0] - tr * (f32(wr[1]) * d[2] - f32(wr[2]) * d[1]),
+              d[1] - tr * (f32(wr[2]) * d[0] - f32(wr[0]) * d[2]),
+              d[2] - tr * (f32(wr[0]) * d[1] - f32(wr[1]) * d[0])]
+        R, t = self.T[:3, :3], self.T[:3, 3]
+        Rd = [sum(f32(R[r, c]) * dp[c] for c in range(3)) for r in range(3)]
+        Rv = R @ vr
+        # R c' + t with c' = -tau_r v_r
+        Rc = [f32(t[r]) - tr * f32(Rv[r]) for r in range(3)]
+        wq, vq = self.nu_qry[:3], self.nu_qry[3:]
+        Kq = np.asarray(self.K_qry, np.float64)
+
+        def cross_w(x):
+            return [f32(wq[1]) * x[2] - f32(wq[2]) * x[1], f32(wq[2]) * x[0] - f32(wq[0]) * x[2],
+                    f32(wq[0]) * x[1] - f32(wq[1]) * x[0]]
+
+        wRd, wRc = cross_w(Rd), cross_w(Rc)
+
+        def maps(tq):
+            A = [Rd[r] + tq * wRd[r] for r in range(3)]
+            B = [Rc[r] + tq * (wRc[r] + f32(vq[r])) for r in range(3)]
+            a = [sum(f32(Kq[r, c]) * A[c] for c in range(r, 3)) for r in range(3)]
+            k = [sum(f32(Kq[r, c]) * B[c] for c in range(r, 3)) for r in range(3)]
+            return a, k
+
+        # the query line: where the pixel lands at the depth hint (one fixed-point step
+        # from the reference pixel's own line time)
+        a, k = maps(tr)
+        z = (self.depth_hint if self.depth_hint is not None
+             else np.full((H, W), 0.5)).astype(f32)
+        h2 = z * a[2] + k[2]
+        ok = h2 > 1e-9
+        inv = 1.0 / np.where(ok, h2, f32(1.0))
+        tq = np.where(ok, self._tau(shape, (z * a[0] + k[0]) * inv, (z * a[1] + k[1]) * inv),
+                      tr).astype(f32)
+        a, k = maps(tq)
+        return tuple(np.ascontiguousarray(x, f32) for x in (*a, *k))
+
+
+@dataclass
+class RollingState:
+    """The rolling-shutter unknowns and settings of one run.
+
+    Attributes
+    ----------
+    readout_s : float
+        Current readout time (seconds).
+    prior_s, prior_sigma_s : float
+        Gaussian prior of the readout time.
+    estimate : bool
+        Estimate the readout time (else keep it fixed).
+    image_shape : (H, W)
+        Full-resolution image size (the lines are counted there).
+    axis, pose_line : str
+    timestamps : (N,) array
+    T_stored_rel : dict frame -> (4, 4)
+        Stored ``T_i_from_ref`` of every bundle frame (the path's frames outside the
+        query set keep these).
+    depth_hints : dict level -> (H, W) array
+    velocities : dict frame -> (6,)
+    history : list of dict
+    """
+
+    readout_s: float
+    prior_s: float
+    prior_sigma_s: float
+    estimate: bool
+    image_shape: tuple[int, int]
+    axis: str
+    pose_line: str
+    timestamps: np.ndarray
+    T_stored_rel: dict
+    depth_hints: dict = field(default_factory=dict)
+    velocities: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)
+
+    @property
+    def shutter(self) -> RollingShutter:
+        return RollingShutter(self.readout_s, self.image_shape, self.axis, self.pose_line)
+
+    def refresh_velocities(self, current: dict[int, np.ndarray]) -> None:
+        """Velocities from the current relative poses (``current``) and the stored ones."""
+        T_rel = dict(self.T_stored_rel)
+        T_rel.update(current)
+        T_rel[0] = np.eye(4)
+        self.velocities = frame_velocities(T_rel, self.timestamps, [0, *current])
+
+    def geometry(self, index: int, K_ref, T, K_qry, level: int) -> FrameGeometry:
+        base = FrameGeometry.from_pose(index, K_ref, T, K_qry)
+        if index not in self.velocities:
+            self.refresh_velocities({index: np.asarray(T, np.float64)})
+        return RollingFrameGeometry(
+            index, base.M, base.k, np.asarray(K_ref, np.float64), np.asarray(K_qry, np.float64),
+            np.asarray(T, np.float64), self.velocities[0], self.velocities[index],
+            self.shutter, self.depth_hints.get(level))
+
+
+# ------------------------------------------------------------------- readout step
+def _readout_terms(problem: LevelProblem, fg0: FrameGeometry, fg1: FrameGeometry,
+                   delta_s: float, z: np.ndarray):
+    """``(sum W J e, sum W J^2, energy)`` of one frame w.r.t. the readout time."""
+    img = problem.get_image(fg0.index)
+    uq, vq, _, _, front = fg0.warp(z, fg0.rays(problem.shape))
+    u1, v1, _, _, _ = fg1.warp(z, fg1.rays(problem.shape))
+    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
+    J = (gu * (u1 - uq) + gv * (v1 - vq)) * (mf / np.float32(delta_s))
+    C = problem._G(e * e)
+    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
+    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
+    W = problem._G(w) * mf
+    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
+    return (float(np.sum(W * J * e, dtype=np.float64)), float(np.sum(W * J * J, dtype=np.float64)),
+            energy)
+
+
+def readout_objective(problem: LevelProblem, geometries, z: np.ndarray, var: float,
+                      state: RollingState) -> float:
+    """Photometric energy of all frames / var plus the readout prior."""
+    E = 0.0
+    for fg in geometries:
+        img = problem.get_image(fg.index)
+        uq, vq, _, _, front = fg.warp(z, fg.rays(problem.shape))
+        e, _, _, mf = problem.sampled_residual(img, uq, vq, front)
+        C = problem._G(e * e)
+        full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
+        E += float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
+    return E / var + ((state.readout_s - state.prior_s) / state.prior_sigma_s) ** 2
+
+
+def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state: RollingState,
+                 iterations: int = 2, delta_s: float = 1e-3, max_step_s: float = 0.01) -> float:
+    """Gauss-Newton steps on the readout time at fixed depth and poses.
+
+    Parameters
+    ----------
+    problem : LevelProblem
+        The (pose-step) level problem; ``s2`` set.
+    build : callable
+        ``build() -> list of FrameGeometry`` at the state's current readout time.
+    z : (H, W) array
+    var : float
+        Photometric residual variance (as in the pose step).
+    state : RollingState
+        Updated in place.
+
+    Returns
+    -------
+    readout_s : float
+    """
+    z = np.asarray(z, np.float32)
+    P = state.prior_sigma_s ** -2
+    for _ in range(iterations):
+        r0 = state.readout_s
+        geo0 = build()
+        state.readout_s = r0 + delta_s
+        geo1 = build()
+        state.readout_s = r0
+        b = N = E0 = 0.0
+        for fg0, fg1 in zip(geo0, geo1):
+            bb, nn, ee = _readout_terms(problem, fg0, fg1, delta_s, z)
+            b += bb
+            N += nn
+            E0 += ee
+        E0 = E0 / var + P * (r0 - state.prior_s) ** 2
+        g = b / var + P * (r0 - state.prior_s)
+        step = -g / (N / var + P)
+        step = float(np.clip(step, -max_step_s, max_step_s))
+        accepted = False
+        for _half in range(2):
+            r1 = max(r0 + step, 0.0)
+            state.readout_s = r1
+            E1 = readout_objective(problem, build(), z, var, state)
+            if E1 <= E0:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            state.readout_s = r0
+        state.history.append({"readout_ms": state.readout_s * 1e3, "accepted": accepted,
+                              "gradient": g, "curvature": N / var + P})
+        if not accepted:
+            break
+    return state.readout_s
+
+
+__all__ = ["frame_velocities", "RollingFrameGeometry", "RollingState", "readout_step",
+           "readout_objective"]

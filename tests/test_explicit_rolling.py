@@ -1,0 +1,123 @@
+"""Rolling shutter in the explicit solver (hndr_classic/explicit/rolling.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hndr_classic.errors import ConfigError
+from hndr_classic.explicit.config import load_config
+from hndr_classic.explicit.model import FrameGeometry
+from hndr_classic.explicit.rolling import RollingFrameGeometry, frame_velocities
+from hndr_classic.geometry.camera import IPHONE12PRO_K_LANDSCAPE, portrait_intrinsics, scale_intrinsics
+from hndr_classic.geometry.pose import so3_exp
+from hndr_classic.geometry.projection import pixel_grid
+from hndr_classic.geometry.rolling_shutter import RollingShutter, project_rolling, unproject_rolling
+
+FULL = (1920, 1440)
+SHAPE = (240, 180)     # a pyramid level of a 480x360 bundle (factor 8 from full)
+
+
+def _K(shape):
+    return portrait_intrinsics(scale_intrinsics(IPHONE12PRO_K_LANDSCAPE, shape[1] / 1440),
+                               shape[1])
+
+
+def _setup(seed, readout=0.02, axis="u_desc"):
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(rng.normal(size=3) * 0.003)
+    T[:3, 3] = rng.normal(size=3) * 0.003
+    nu_r = np.concatenate([rng.normal(size=3) * np.radians(2.0), rng.normal(size=3) * 0.02])
+    nu_q = np.concatenate([rng.normal(size=3) * np.radians(2.0), rng.normal(size=3) * 0.02])
+    sh = RollingShutter(readout, FULL, axis, "middle")
+    z = (0.3 + 0.2 * rng.random(SHAPE)).astype(np.float32)
+    K = _K(SHAPE)
+    base = FrameGeometry.from_pose(1, K, T, K)
+    fg = RollingFrameGeometry(1, base.M, base.k, K, K, T, nu_r, nu_q, sh, z)
+    return fg, T, nu_r, nu_q, z, K
+
+
+def _exact(fg, T, nu_r, nu_q, z, K, axis="u_desc"):
+    """The exact model of hndr_classic.geometry.rolling_shutter on the level grid
+    (line times from full-resolution pixel positions)."""
+    s = FULL[1] / SHAPE[1]
+    sh_level = RollingShutter(fg.shutter.readout_s, SHAPE, axis, "middle")
+    px = pixel_grid(SHAPE).reshape(-1, 2)
+    # full-res line fraction of a level pixel = level fraction + a constant offset;
+    # build it exactly with a shutter on the level grid whose times match
+    full_px = (px + 0.5) * s - 0.5
+    tau_full = fg.shutter.offset(full_px)
+    tau_level = sh_level.offset(px)
+    assert np.allclose(tau_full - tau_level, (tau_full - tau_level)[0])
+    # the exact model with the level shutter, then shifted times: use the full-res
+    # pixel coordinates and full-res intrinsics instead (same rays)
+    K_full = _K(FULL)
+    X = unproject_rolling(full_px, z.reshape(-1).astype(np.float64), K_full, np.eye(4), nu_r,
+                          fg.shutter)
+    q = project_rolling(X, K_full, T, nu_q, fg.shutter).pixels
+    return ((q + 0.5) / s - 0.5).reshape(SHAPE + (2,))
+
+
+@pytest.mark.parametrize("axis", ["u_desc", "v_asc"])
+def test_rolling_warp_matches_the_exact_model(axis):
+    fg, T, nu_r, nu_q, z, K = _setup(1, axis=axis)
+    uq, vq, _, _, front = fg.warp(z, fg.rays(SHAPE))
+    ref = _exact(fg, T, nu_r, nu_q, z, K, axis)
+    err = np.hypot(uq - ref[..., 0], vq - ref[..., 1])
+    assert front.all()
+    assert err.max() < 2e-3          # px at 240x180: first order in tau, float32 maps
+    # the rolling shutter matters here (the global-shutter warp is far off)
+    ug, vg, _, _, _ = FrameGeometry.from_pose(1, K, T, K).warp(z)
+    assert np.hypot(ug - ref[..., 0], vg - ref[..., 1]).max() > 0.05
+
+
+def test_zero_readout_is_the_global_warp():
+    fg, T, *_ , z, K = _setup(2, readout=0.0)
+    uq, vq, du, dv, _ = fg.warp(z, fg.rays(SHAPE))
+    ug, vg, dug, dvg, _ = FrameGeometry.from_pose(1, K, T, K).warp(z)
+    np.testing.assert_allclose(uq, ug, atol=2e-4)
+    np.testing.assert_allclose(vq, vg, atol=2e-4)
+    np.testing.assert_allclose(du, dug, rtol=1e-4, atol=1e-3)
+
+
+def test_depth_derivative_of_the_rolling_warp():
+    fg, *_, z, K = _setup(3)
+    rays = fg.rays(SHAPE)
+    _, _, du, dv, _ = fg.warp(z, rays)
+    h = 1e-4
+    up, vp, *_ = fg.warp(z + np.float32(h), rays)
+    um, vm, *_ = fg.warp(z - np.float32(h), rays)
+    np.testing.assert_allclose(du, (up - um) / (2 * h), rtol=2e-2, atol=0.5)
+    np.testing.assert_allclose(dv, (vp - vm) / (2 * h), rtol=2e-2, atol=0.5)
+
+
+def test_frame_velocities_of_a_smooth_path():
+    """A path with known velocity: 10 Hz tremor plus drift, sampled at 60 Hz."""
+    ts = np.arange(12) / 60.0
+    w_true = lambda t: np.array([0.01 * np.cos(2 * np.pi * 10 * t), 0.004, -0.002])  # noqa: E731
+
+    def path(t):
+        ang = np.array([0.01 * np.sin(2 * np.pi * 10 * t) / (2 * np.pi * 10), 0.004 * t,
+                        -0.002 * t])
+        T = np.eye(4)
+        T[:3, :3] = so3_exp(ang)
+        T[:3, 3] = [0.008 * t, 0.05e-3 * np.sin(2 * np.pi * 9 * t), 0.0]
+        return T
+
+    T_rel = {i: path(t) for i, t in enumerate(ts)}
+    nu = frame_velocities(T_rel, ts)
+    for i in range(2, 10):       # inside: a 4th-order difference of a 10 Hz motion
+        np.testing.assert_allclose(nu[i][:3], w_true(ts[i]), atol=1.5e-3)
+        assert abs(nu[i][3] - 0.008) < 1e-4
+    # the end frames use one-sided fits, still close
+    np.testing.assert_allclose(nu[0][:3], w_true(0.0), atol=3e-3)
+    assert set(nu) == set(range(12))
+
+
+@pytest.mark.parametrize("key,value", [("readout_axis", "x"), ("pose_line", "last"),
+                                       ("readout_ms", -1.0), ("readout_sigma_ms", 0.0),
+                                       ("rolling_shutter", "yes")])
+def test_bad_rolling_config(key, value):
+    with pytest.raises(ConfigError, match=key):
+        load_config(overrides={key: value})

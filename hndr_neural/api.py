@@ -46,6 +46,12 @@ def prepare_trainer(bundle: Bundle, request: RefineRequest, cfg: NeuralConfig | 
     frames = select_frames(bundle, request.frames)
     require_parallax(bundle, frames)
     data = build_frame_data(bundle, frames, cfg.train.downscale, device)
+    if cfg.train.rolling_shutter:
+        from hndr_neural.rolling import rolling_data
+
+        t = cfg.train
+        data.rolling = rolling_data(bundle, data.frame_ids, data.shape, t.readout_ms,
+                                    t.readout_axis, t.pose_line, device, data.K.dtype)
     trainer = Trainer(data, cfg, seed=request.seed, work_dir=request.work_dir,
                       resume=request.resume, progress=request.progress,
                       fingerprint=bundle_fingerprint(bundle, frames, cfg))

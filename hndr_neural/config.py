@@ -192,6 +192,16 @@ class TrainConfig:
         Coarse-to-fine (BARF-style): the MLP's positional-encoding frequencies
         are switched on one by one over this many epochs while the poses settle
         (0 = off).
+    rolling_shutter : bool
+        Project with the rolling-shutter model (``hndr_neural/rolling.py``, the
+        explicit solver's model): every line at its own pose, velocities from the
+        stored path; off by default (global shutter, the paper's model).
+    readout_ms : float
+        Readout time of that model (fixed here; ``hndr refine --method classic``
+        with ``rolling_shutter`` estimates it and prints it in its extras).
+    readout_axis, pose_line : str
+        Line direction (``u_desc``: portrait columns from the right, a portrait
+        phone) and the line the stored pose refers to (``middle`` or ``first``).
     """
 
     epochs: int = 200
@@ -219,6 +229,10 @@ class TrainConfig:
     pose_lr: float = 0.2
     pose_noise_px: float = 2.0
     pose_warmup_epochs: int = 0
+    rolling_shutter: bool = False
+    readout_ms: float = 20.0
+    readout_axis: str = "u_desc"
+    pose_line: str = "middle"
 
 
 @dataclass
@@ -370,6 +384,10 @@ class NeuralConfig:
         _num(t.pose_lr, "train.pose_lr", 0.0, 10.0, strict_low=True)
         _num(t.pose_noise_px, "train.pose_noise_px", 0.0, None, strict_low=True)
         _int(t.pose_warmup_epochs, "train.pose_warmup_epochs", 0, 100000)
+        _bool(t.rolling_shutter, "train.rolling_shutter")
+        _num(t.readout_ms, "train.readout_ms", 0.0, 1000.0)
+        _choice(t.readout_axis, "train.readout_axis", ("u_desc", "u_asc", "v_asc", "v_desc"))
+        _choice(t.pose_line, "train.pose_line", ("middle", "first"))
         _choice(q.grid, "recon.grid", ("pixels", "notebook"))
         _int(q.rows, "recon.rows", 2, 1 << 15)
         _int(q.cols, "recon.cols", 2, 1 << 15)

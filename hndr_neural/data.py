@@ -9,6 +9,7 @@ converted only where sampled. Intrinsics and poses are the bundle's own
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -52,6 +53,8 @@ class FrameData:
     T_qry_from_ref: torch.Tensor
     frame_ids: list[int]
     image_ref: np.ndarray
+    #: :class:`hndr_neural.rolling.RollingData` when ``train.rolling_shutter`` is on.
+    rolling: Any = None
 
     @property
     def num_query(self) -> int:

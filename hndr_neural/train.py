@@ -54,6 +54,7 @@ from hndr_neural.geometry import (
     window_offsets,
 )
 from hndr_neural.model import OffsetMLP, initial_confidence, median_filter, normalise_pixels
+from hndr_neural.rolling import line_time, line_to_stored, project_rolling
 
 CHECKPOINT_NAME = "checkpoint.pt"
 LOSS_LOG_NAME = "losses.csv"
@@ -295,6 +296,13 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     img_q, img_r = data.images[row], data.images[0]
     T_qr, T_rq = relative_poses(model, data, row)
     refine = model.pose_delta is not None
+    rs = None
+    if t.rolling_shutter:
+        rs = data.rolling
+        if rs is None:
+            raise ConfigError("train.rolling_shutter: the frame data has no rolling-shutter "
+                              "velocities (hndr_neural.rolling.rolling_data)")
+        nu_q, nu_r = rs.velocities[row], rs.velocities[0]
     # Without pose refinement nothing before the MLP depends on a parameter.
     with (nullcontext() if refine else torch.no_grad()):
         ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
@@ -302,9 +310,14 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         if t.lidar_init == "constant_1m":   # the paper's no-LiDAR ablation
             z_q = torch.ones_like(z_q)
         points_q = unproject(u, v, z_q, K_q)
+        if rs is not None:   # from the query pixel's line camera to the stored one
+            points_q = line_to_stored(points_q, line_time(u, v, rs.coef), nu_q)
         points_r = transform_points(T_rq, points_q)
+        if rs is not None:   # onto the reference line it lands on (implicit)
+            u_r, v_r, points_r, tau_r = project_rolling(points_r, K_r, nu_r, rs.coef)
+        else:
+            u_r, v_r = project(points_r, K_r)
         z_r = points_r[:, 2]
-        u_r, v_r = project(points_r, K_r)
         K = t.patch_size
         patch_r, valid_r = sampler(img_r, data.shape, u_r, v_r, K, win_offsets)
         if t.offset_direction == "ray":
@@ -326,8 +339,13 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         points_f = rays * z_new[:, None]
     else:
         points_f = torch.cat([points_r[:, :2], z_new[:, None]], dim=-1)
+    if rs is not None:
+        points_f = line_to_stored(points_f, tau_r, nu_r)
     points_fq = transform_points(T_qr, points_f)
-    u_f, v_f = project(points_fq, K_down)
+    if rs is not None:
+        u_f, v_f, points_fq, _ = project_rolling(points_fq, K_down, nu_q, rs.coef)
+    else:
+        u_f, v_f = project(points_fq, K_down)
     patch_f, valid_f = sampler(img_q, data.shape, u_f, v_f, K, win_offsets)
     if zero_pad:
         # The code keeps every sample; only non-finite ones (a point at z = 0) are

@@ -8,7 +8,8 @@ import pytest
 from hndr_classic.errors import ConfigError
 from hndr_classic.explicit.config import load_config
 from hndr_classic.explicit.model import FrameGeometry
-from hndr_classic.explicit.rolling import RollingFrameGeometry, frame_velocities
+from hndr_classic.explicit.rolling import RollingFrameGeometry
+from hndr_classic.geometry.rolling_shutter import path_velocities
 from hndr_classic.geometry.camera import IPHONE12PRO_K_LANDSCAPE, portrait_intrinsics, scale_intrinsics
 from hndr_classic.geometry.pose import so3_exp
 from hndr_classic.geometry.projection import pixel_grid
@@ -106,7 +107,7 @@ def test_frame_velocities_of_a_smooth_path():
         return T
 
     T_rel = {i: path(t) for i, t in enumerate(ts)}
-    nu = frame_velocities(T_rel, ts)
+    nu = path_velocities(T_rel, ts)
     for i in range(2, 10):       # inside: a 4th-order difference of a 10 Hz motion
         np.testing.assert_allclose(nu[i][:3], w_true(ts[i]), atol=1.5e-3)
         assert abs(nu[i][3] - 0.008) < 1e-4

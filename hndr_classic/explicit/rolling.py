@@ -21,7 +21,7 @@ which depends on where the pixel lands: it is evaluated once per geometry at a d
 hint (``Z_avg``; a 5 mm depth error moves the query pixel by ~0.1 px at 480x360,
 i.e. its line time by 4 us, negligible), starting from ``tau_r``.
 
-Velocities (:func:`frame_velocities`) are not free unknowns here: each frame's
+Velocities (:func:`~hndr_classic.geometry.rolling_shutter.path_velocities`) are not free unknowns here: each frame's
 velocity is the derivative of the *current* (refined) relative-pose path at its
 timestamp, from a local cubic fit over up to two neighbours on each side (one side
 for the first and last frames), refreshed whenever the geometries are rebuilt. A
@@ -45,55 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hndr_classic.explicit.model import FrameGeometry, LevelProblem, robust_rho, robust_weight
-from hndr_classic.geometry.pose import invert_rigid, so3_log
-from hndr_classic.geometry.rolling_shutter import RollingShutter
-
-
-# ------------------------------------------------------------------- velocities
-def _log_motion(D: np.ndarray) -> np.ndarray:
-    """``(omega, v)`` of ``D = [R | v]`` in the first-order map ``E`` of the model."""
-    return np.concatenate([so3_log(D[:3, :3]), D[:3, 3]])
-
-
-def frame_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
-                     frames=None) -> dict[int, np.ndarray]:
-    """Velocity ``(omega, v)`` of each frame in its own camera frame.
-
-    Parameters
-    ----------
-    T_rel : dict frame -> (4, 4) array
-        ``T_i_from_ref`` of every frame of the path (frame 0: identity).
-    timestamps : (N,) array
-        Seconds.
-    frames : iterable of int, optional
-        Frames to return (default all of ``T_rel``).
-
-    Returns
-    -------
-    velocities : dict frame -> (6,) float64 array
-        rad/s then m/s. From a least-squares polynomial ``xi_j = nu dt + ...`` through
-        the motions ``xi_j = log(T_j T_i^-1)`` to up to two neighbours on each side
-        (degree ``min(3, count)``: a 4th-order central difference inside). Frames
-        with no neighbour get zero.
-    """
-    idx = sorted(T_rel)
-    out = {}
-    for i in (idx if frames is None else frames):
-        pos = idx.index(i)
-        nb = [j for j in idx[max(0, pos - 2): pos + 3] if j != i]
-        if len(nb) < 2 and len(idx) > 2:    # an end frame: two on the one side
-            nb = [j for j in idx[max(0, pos - 3): pos + 4] if j != i][:3]
-        if not nb:
-            out[i] = np.zeros(6)
-            continue
-        Ti_inv = invert_rigid(T_rel[i])
-        dt = np.array([timestamps[j] - timestamps[i] for j in nb])
-        xi = np.stack([_log_motion(T_rel[j] @ Ti_inv) for j in nb])
-        deg = min(3, len(nb))
-        A = np.stack([dt ** (p + 1) for p in range(deg)], axis=1)
-        coef, *_ = np.linalg.lstsq(A, xi, rcond=None)
-        out[i] = coef[0]
-    return out
+from hndr_classic.geometry.rolling_shutter import RollingShutter, path_velocities
 
 
 # ------------------------------------------------------------------- geometry
@@ -232,7 +184,7 @@ class RollingState:
         T_rel = dict(self.T_stored_rel)
         T_rel.update(current)
         T_rel[0] = np.eye(4)
-        self.velocities = frame_velocities(T_rel, self.timestamps, [0, *current])
+        self.velocities = path_velocities(T_rel, self.timestamps, [0, *current])
 
     def geometry(self, index: int, K_ref, T, K_qry, level: int) -> FrameGeometry:
         base = FrameGeometry.from_pose(index, K_ref, T, K_qry)
@@ -332,5 +284,5 @@ def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state:
     return state.readout_s
 
 
-__all__ = ["frame_velocities", "RollingFrameGeometry", "RollingState", "readout_step",
+__all__ = ["RollingFrameGeometry", "RollingState", "readout_step",
            "readout_objective"]

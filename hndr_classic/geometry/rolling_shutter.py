@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hndr_classic.errors import HndrError
-from hndr_classic.geometry.pose import invert_rigid, skew, so3_exp
+from hndr_classic.geometry.pose import invert_rigid, skew, so3_exp, so3_log
 from hndr_classic.geometry.projection import (
     _check_K,
     _check_last,
@@ -388,7 +388,54 @@ def project_rolling_jacobians(points_world: np.ndarray, K: np.ndarray,
     return proj, RollingJacobians(d_point, d_pose, d_velocity, d_readout)
 
 
+# -------------------------------------------------------------- path velocities
+def _log_motion(D: np.ndarray) -> np.ndarray:
+    """``(omega, v)`` of ``D = [R | v]`` in the first-order map ``E`` of the model."""
+    return np.concatenate([so3_log(D[:3, :3]), D[:3, 3]])
+
+
+def path_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
+                     frames=None) -> dict[int, np.ndarray]:
+    """Velocity ``(omega, v)`` of each frame in its own camera frame.
+
+    Parameters
+    ----------
+    T_rel : dict frame -> (4, 4) array
+        ``T_i_from_ref`` of every frame of the path (frame 0: identity).
+    timestamps : (N,) array
+        Seconds.
+    frames : iterable of int, optional
+        Frames to return (default all of ``T_rel``).
+
+    Returns
+    -------
+    velocities : dict frame -> (6,) float64 array
+        rad/s then m/s. From a least-squares polynomial ``xi_j = nu dt + ...`` through
+        the motions ``xi_j = log(T_j T_i^-1)`` to up to two neighbours on each side
+        (degree ``min(3, count)``: a 4th-order central difference inside). Frames
+        with no neighbour get zero.
+    """
+    idx = sorted(T_rel)
+    out = {}
+    for i in (idx if frames is None else frames):
+        pos = idx.index(i)
+        nb = [j for j in idx[max(0, pos - 2): pos + 3] if j != i]
+        if len(nb) < 2 and len(idx) > 2:    # an end frame: two on the one side
+            nb = [j for j in idx[max(0, pos - 3): pos + 4] if j != i][:3]
+        if not nb:
+            out[i] = np.zeros(6)
+            continue
+        Ti_inv = invert_rigid(T_rel[i])
+        dt = np.array([timestamps[j] - timestamps[i] for j in nb])
+        xi = np.stack([_log_motion(T_rel[j] @ Ti_inv) for j in nb])
+        deg = min(3, len(nb))
+        A = np.stack([dt ** (p + 1) for p in range(deg)], axis=1)
+        coef, *_ = np.linalg.lstsq(A, xi, rcond=None)
+        out[i] = coef[0]
+    return out
+
+
 __all__ = ["READOUT_AXES", "POSE_LINES", "DEFAULT_READOUT_AXIS", "DEFAULT_POSE_LINE",
            "RollingShutter", "RollingProjection", "RollingJacobians", "motion", "line_pose",
            "so3_left_jacobian", "unproject_rolling", "project_rolling",
-           "project_rolling_jacobians"]
+           "project_rolling_jacobians", "path_velocities"]

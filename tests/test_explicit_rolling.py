@@ -122,3 +122,39 @@ def test_frame_velocities_of_a_smooth_path():
 def test_bad_rolling_config(key, value):
     with pytest.raises(ConfigError, match=key):
         load_config(overrides={key: value})
+
+
+def test_velocity_jacobian_is_the_pose_jacobian_times_the_line_time():
+    """What the velocity step assumes: d(query pixel)/d(nu_q) = tau_q * d/d(xi)."""
+    from hndr_classic.explicit.poses import flow_jacobian_pose
+    from hndr_classic.explicit.rolling import query_line_times
+
+    fg, T, nu_r, nu_q, z, K = _setup(5, readout=0.03)
+    tq = query_line_times(fg, z, SHAPE)
+    a0, a1, a2, k0, k1, k2 = fg.rays(SHAPE)
+    h = [z * a0 + k0, z * a1 + k1, z * a2 + k2]
+    du, dv = flow_jacobian_pose(*h, K)
+    for k in range(6):
+        eps = 0.05 if k < 3 else 0.01   # large: the maps are float32, the warp ~linear in nu
+        d = np.zeros(6)
+        d[k] = eps
+        outs = []
+        for sgn in (1, -1):
+            g = RollingFrameGeometry(1, fg.M, fg.k, K, K, T, nu_r, nu_q + sgn * d, fg.shutter, z)
+            outs.append(g.warp(z, g.rays(SHAPE))[:2])
+        num_u = (outs[0][0] - outs[1][0]) / (2 * eps)
+        num_v = (outs[0][1] - outs[1][1]) / (2 * eps)
+        scale = max(np.abs(num_u).max(), np.abs(num_v).max())
+        assert scale > 0
+        np.testing.assert_allclose(du[k] * tq, num_u, atol=0.03 * scale)
+        np.testing.assert_allclose(dv[k] * tq, num_v, atol=0.03 * scale)
+
+
+def test_query_line_times_are_those_of_the_warped_pixels():
+    from hndr_classic.explicit.rolling import query_line_times
+
+    fg, *_, z, K = _setup(6)
+    uq, vq, *_ = fg.warp(z, fg.rays(SHAPE))
+    tq = query_line_times(fg, z, SHAPE)
+    full = np.stack([(uq + 0.5) * 8 - 0.5, (vq + 0.5) * 8 - 0.5], -1)
+    np.testing.assert_allclose(tq, fg.shutter.offset(full), atol=1e-7)

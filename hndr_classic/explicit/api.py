@@ -322,18 +322,29 @@ def _rolling_state(run: _Run):
     # the query pixel's line is looked up at the phone depth (module docstring)
     state.depth_hints = {lv: run.z_lidar(lv).astype(np.float32)
                          for lv in range(len(run.plan.shapes))}
+    state.velocity_window = cfg.velocity_window
+    state.correction_sigma = np.array([np.radians(cfg.velocity_sigma_deg_s)] * 3
+                                      + [cfg.velocity_sigma_mm_s * 1e-3] * 3)
     return state
 
 
 def _readout_round(run: _Run, pp: LevelProblem, lv: int, z: np.ndarray, var: float,
-                   indices) -> None:
-    """Gauss-Newton steps on the readout time after a pose round (fixed depth, poses)."""
-    from hndr_classic.explicit.rolling import readout_step
+                   indices, velocities: bool = False) -> None:
+    """After a pose round (fixed depth and poses): Gauss-Newton steps on every query
+    frame's velocity correction (``velocities``), then on the readout time."""
+    from hndr_classic.explicit.rolling import readout_step, refine_frame_velocity
 
     state = run.poses.rolling
-    if state is None or not state.estimate or run.cfg.readout_iterations == 0:
+    if state is None:
         return
     frames = [run.plan.qry[k] for k in indices]
+    if velocities and run.cfg.velocity_iterations > 0:
+        run.poses.geometries(frames, lv)     # velocities from the poses just refined
+        for i in frames:
+            refine_frame_velocity(pp, run.poses, i, lv, z, var, run.cfg.velocity_iterations,
+                                  run.cfg.max_step_px)
+    if not state.estimate or run.cfg.readout_iterations == 0:
+        return
     readout_step(pp, lambda: run.poses.geometries(frames, lv), z, var, state,
                  run.cfg.readout_iterations)
 
@@ -385,7 +396,7 @@ def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indice
         pp._rays.clear()
         run.bar.update(cfg.pose_iterations + 1)
     run.poses.renormalise_path_scale(scale_before)
-    _readout_round(run, pp, lv, z, var, indices)
+    _readout_round(run, pp, lv, z, var, indices, velocities=True)
     problem.frames = run.poses.geometries(run.plan.qry, lv)
     problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
     run.pose_log.append({"level": lv, "shape": list(problem.shape),
@@ -611,6 +622,8 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
     if run.poses.rolling is not None:
         extras["readout_ms"] = run.poses.rolling.readout_s * 1e3
         extras["readout_history"] = run.poses.rolling.history
+        extras["velocity_corrections"] = {
+            int(i): [float(x) for x in d] for i, d in run.poses.rolling.corrections.items()}
     out_cfg = cfg.to_dict()
     out_cfg["frames_used"] = len(plan.qry)
     return DepthResult(depth, conf.astype(np.float32), "classic",

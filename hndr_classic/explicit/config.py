@@ -212,6 +212,21 @@ class ClassicConfig:
         pose round); ``False`` fixes it at ``readout_ms``.
     readout_iterations : int
         Gauss-Newton steps on the readout time per pose round.
+    velocity_window : int
+        Frames on each side of the least-squares cubic whose slope is a frame's
+        velocity (the refined pose path's derivative).
+    velocity_iterations : int
+        Gauss-Newton steps per pose round on each query frame's velocity correction
+        (added to the velocity of the refined pose path; 0, the default: velocities
+        from the path only). Measured on the 480x360 relief benchmark bundle (seed
+        11, 15 ms): one step per round took the error from 1.98 to 3.79 mm: at fixed
+        depth the corrections absorb the depth's residual error (the velocity
+        Jacobian is a column ramp of the pose Jacobian, which a smooth depth error
+        also produces).
+    velocity_sigma_deg_s, velocity_sigma_mm_s : float
+        Prior standard deviation of each component of a velocity correction: the
+        path velocity's error from per-frame pose noise (0.05 mm / 0.003 degrees per
+        frame give about 3 mm/s and 0.2 deg/s).
     readout_axis : str
         Line direction in the images
         (:data:`hndr_classic.geometry.rolling_shutter.READOUT_AXES`); ``u_desc``
@@ -278,6 +293,10 @@ class ClassicConfig:
     readout_sigma_ms: float = 10.0
     estimate_readout: bool = True
     readout_iterations: int = 2
+    velocity_window: int = 2
+    velocity_iterations: int = 0
+    velocity_sigma_deg_s: float = 0.2
+    velocity_sigma_mm_s: float = 3.0
     readout_axis: str = "u_desc"
     pose_line: str = "middle"
 
@@ -296,7 +315,7 @@ _CHOICES = {
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
              "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas",
-             "readout_sigma_ms"}
+             "readout_sigma_ms", "velocity_sigma_deg_s", "velocity_sigma_mm_s"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
            "search_min_range_m", "pose_blur_px", "readout_ms"}
@@ -304,7 +323,8 @@ _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_ma
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
             "pose_max_level_pixels": 0, "pose_refit_iterations": 0,
-            "pose_rounds": 1, "readout_iterations": 0}
+            "pose_rounds": 1, "readout_iterations": 0, "velocity_iterations": 0,
+            "velocity_window": 1}
 
 #: Upper bounds: beyond them a value is a typo or an attack (iterations 1e9, a patch
 #: of 10^6 pixels, weights of 1e308), which would run for days or exhaust memory.
@@ -324,7 +344,8 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "pose_refit_iterations": 1000, "pose_rounds": 20, "pose_blur_px": 20.0,
         "search_window_sigmas": 100.0,
         "lidar_scale_sigma": 1.0, "readout_ms": 1000.0, "readout_sigma_ms": 1000.0,
-        "readout_iterations": 100}
+        "readout_iterations": 100, "velocity_iterations": 100, "velocity_window": 60,
+        "velocity_sigma_deg_s": 1000.0, "velocity_sigma_mm_s": 10000.0}
 #: Most entries of ``iterations`` and largest entry.
 _MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
 

@@ -290,8 +290,8 @@ def flow_jacobian_pose(h0: np.ndarray, h1: np.ndarray, h2: np.ndarray, K_qry: np
 
 
 def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
-                          z: np.ndarray, image: np.ndarray | None = None
-                          ) -> PoseNormalEquations:
+                          z: np.ndarray, image: np.ndarray | None = None,
+                          jac_scale: np.ndarray | None = None) -> PoseNormalEquations:
     """Warp one query frame at depth ``z`` and accumulate its pose normal equations.
 
     Parameters
@@ -304,6 +304,10 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
         The frame's intrinsics at this level.
     z : (H, W) float32 array
         Reference depth, metres.
+    jac_scale : (H, W) float32 array, optional
+        Per-pixel factor of the Jacobian: the query line time ``tau_q`` turns the
+        pose Jacobian into the velocity Jacobian of a rolling-shutter frame
+        (``hndr_classic/explicit/rolling.py``).
 
     Returns
     -------
@@ -319,6 +323,9 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     uq, vq = h0 * inv, h1 * inv
     e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
     du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
+    if jac_scale is not None:
+        du = [d * jac_scale for d in du]
+        dv = [d * jac_scale for d in dv]
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     C = problem._G(e * e)
     full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)

@@ -174,6 +174,13 @@ class RollingState:
     depth_hints: dict = field(default_factory=dict)
     velocities: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    #: Neighbours each side of the path-velocity fit.
+    velocity_window: int = 2
+    #: Per-query-frame velocity corrections (added to the path's velocity).
+    corrections: dict = field(default_factory=dict)
+    #: Prior sigmas of a correction: rad/s (x3), then m/s (x3).
+    correction_sigma: np.ndarray = field(default_factory=lambda: np.array(
+        [np.radians(0.2)] * 3 + [3e-3] * 3))
 
     @property
     def shutter(self) -> RollingShutter:
@@ -184,16 +191,77 @@ class RollingState:
         T_rel = dict(self.T_stored_rel)
         T_rel.update(current)
         T_rel[0] = np.eye(4)
-        self.velocities = path_velocities(T_rel, self.timestamps, [0, *current])
+        self.velocities = path_velocities(T_rel, self.timestamps, [0, *current],
+                                          self.velocity_window)
 
     def geometry(self, index: int, K_ref, T, K_qry, level: int) -> FrameGeometry:
         base = FrameGeometry.from_pose(index, K_ref, T, K_qry)
         if index not in self.velocities:
             self.refresh_velocities({index: np.asarray(T, np.float64)})
+        nu_q = self.velocities[index] + self.corrections.get(index, np.zeros(6))
         return RollingFrameGeometry(
             index, base.M, base.k, np.asarray(K_ref, np.float64), np.asarray(K_qry, np.float64),
-            np.asarray(T, np.float64), self.velocities[0], self.velocities[index],
+            np.asarray(T, np.float64), self.velocities[0], nu_q,
             self.shutter, self.depth_hints.get(level))
+
+
+# ------------------------------------------------------------------ velocity step
+def query_line_times(fg: RollingFrameGeometry, z: np.ndarray, shape) -> np.ndarray:
+    """``tau_q`` of every reference pixel's query pixel at depth ``z``, (H, W) float32."""
+    uq, vq, _, _, _ = fg.warp(np.asarray(z, np.float32), fg.rays(shape))
+    return np.asarray(fg._tau(shape, uq, vq), np.float32)
+
+
+def refine_frame_velocity(problem: LevelProblem, poses, index: int, level: int,
+                          z: np.ndarray, var: float, iterations: int,
+                          max_step_px: float) -> None:
+    """Gauss-Newton steps on one query frame's velocity correction at fixed depth and
+    pose (Gaussian prior ``state.correction_sigma``).
+
+    The warp depends on the query velocity only through ``tau_q nu_q`` (first order),
+    so its Jacobian is the pose Jacobian times the pixel's query line time
+    (:func:`~hndr_classic.explicit.poses.pose_normal_equations` with ``jac_scale``).
+    A step that raises the frame's objective is halved once, then abandoned.
+    """
+    from hndr_classic.explicit.poses import pose_normal_equations
+
+    state = poses.rolling
+    K_q = poses.K_qry_levels[index][level]
+    img = problem.get_image(index)
+    P = state.correction_sigma ** -2
+    zf = np.asarray(z, np.float32)
+
+    def terms():
+        fg = poses.geometry(index, level)
+        tq = query_line_times(fg, zf, problem.shape)
+        ne = pose_normal_equations(problem, fg, K_q, zf, img, jac_scale=tq)
+        d = state.corrections.get(index, np.zeros(6))
+        return ne, ne.energy / var + float(np.sum(P * d * d)), d
+
+    ne, E, d = terms()
+    for _ in range(iterations):
+        A = ne.N / var + np.diag(P)
+        g = ne.b / var + P * d
+        try:
+            delta = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError:
+            return
+        if ne.disp.shape[-1]:
+            move = np.abs(np.einsum("dkm,k->dm", ne.disp, delta)).max()
+            if move > max_step_px:
+                delta *= max_step_px / move
+        accepted = False
+        for _half in range(2):
+            state.corrections[index] = d + delta
+            ne_new, E_new, d_new = terms()
+            if E_new <= E:
+                ne, E, d = ne_new, E_new, d_new
+                accepted = True
+                break
+            delta = 0.5 * delta
+        if not accepted:
+            state.corrections[index] = d
+            return
 
 
 # ------------------------------------------------------------------- readout step
@@ -284,5 +352,6 @@ def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state:
     return state.readout_s
 
 
-__all__ = ["RollingFrameGeometry", "RollingState", "readout_step",
+__all__ = ["RollingFrameGeometry", "RollingState", "readout_step", "refine_frame_velocity",
+           "query_line_times",
            "readout_objective"]

@@ -395,7 +395,7 @@ def _log_motion(D: np.ndarray) -> np.ndarray:
 
 
 def path_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
-                     frames=None) -> dict[int, np.ndarray]:
+                    frames=None, half_window: int = 2) -> dict[int, np.ndarray]:
     """Velocity ``(omega, v)`` of each frame in its own camera frame.
 
     Parameters
@@ -406,6 +406,9 @@ def path_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
         Seconds.
     frames : iterable of int, optional
         Frames to return (default all of ``T_rel``).
+    half_window : int
+        Neighbours used on each side (more average out pose noise, fewer follow
+        faster motion).
 
     Returns
     -------
@@ -419,9 +422,11 @@ def path_velocities(T_rel: dict[int, np.ndarray], timestamps: np.ndarray,
     out = {}
     for i in (idx if frames is None else frames):
         pos = idx.index(i)
-        nb = [j for j in idx[max(0, pos - 2): pos + 3] if j != i]
-        if len(nb) < 2 and len(idx) > 2:    # an end frame: two on the one side
-            nb = [j for j in idx[max(0, pos - 3): pos + 4] if j != i][:3]
+        hw = max(int(half_window), 1)
+        nb = [j for j in idx[max(0, pos - hw): pos + hw + 1] if j != i]
+        if len(nb) < hw + 1 and len(idx) > hw + 1:   # an end frame: more on the one side
+            lo = max(0, pos - hw - 1)
+            nb = [j for j in idx[lo: pos + hw + 2] if j != i][:hw + 1]
         if not nb:
             out[i] = np.zeros(6)
             continue

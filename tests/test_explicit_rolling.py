@@ -158,3 +158,44 @@ def test_query_line_times_are_those_of_the_warped_pixels():
     tq = query_line_times(fg, z, SHAPE)
     full = np.stack([(uq + 0.5) * 8 - 0.5, (vq + 0.5) * 8 - 0.5], -1)
     np.testing.assert_allclose(tq, fg.shutter.offset(full), atol=1e-7)
+
+
+def test_readout_step_recovers_the_readout_time():
+    """Gauss-Newton on the readout time at the true depth and poses of a rendered
+    rolling-shutter bundle with smooth hand motion (query frames 8, 16, 24: their
+    velocities differ from the reference's), starting at half the true value with a
+    flat prior; velocities from the whole true path."""
+    import cv2
+
+    from hndr_classic.explicit.model import LevelProblem
+    from hndr_classic.explicit.poses import residual_variance
+    from hndr_classic.explicit.rolling import RollingState, readout_step
+    from hndr_classic.geometry.pose import invert_rigid
+    from hndr_classic.synth import SynthConfig, plan_bundle
+    from hndr_classic.synth.bundle import render_true_view
+
+    n, qry = 25, (8, 16, 24)
+    cfg = SynthConfig("relief", num_frames=n, seed=4, scale=4, motion="smooth",
+                      readout_ms=30.0).with_exact_poses()
+    plan = plan_bundle(cfg)
+    greys = {}
+    for i in (0, *qry):
+        g = (render_true_view(plan, i).rgb.mean(-1) / 255.0).astype(np.float32)
+        greys[i] = cv2.GaussianBlur(g, (0, 0), 1.0)
+    gt = render_true_view(plan, 0).depth.astype(np.float32)
+    T_rel = {i: plan.T_true[i] @ invert_rigid(plan.T_true[0]) for i in range(n)}
+    state = RollingState(0.015, 0.015, 1.0, True, plan.image_shape, "u_desc", "middle",
+                         np.arange(n) / 60.0, T_rel)
+    state.depth_hints = {0: gt}
+    state.refresh_velocities({i: T_rel[i] for i in qry})
+
+    def build():
+        return [state.geometry(i, plan.K, T_rel[i], plan.K, 0) for i in qry]
+
+    problem = LevelProblem(I_ref=greys[0], z_lidar=gt, frames=build(),
+                           get_image=lambda i: greys[i])
+    problem.calibrate_scale(gt)
+    readout_step(problem, build, gt, residual_variance(problem), state, iterations=5)
+    # measured 25.1 ms (-16 %): the frames' velocities change within a readout (tremor)
+    assert abs(state.readout_s - 0.030) < 0.006
+    assert state.history[0]["accepted"]

@@ -199,3 +199,33 @@ def test_readout_step_recovers_the_readout_time():
     # measured 25.1 ms (-16 %): the frames' velocities change within a readout (tremor)
     assert abs(state.readout_s - 0.030) < 0.006
     assert state.history[0]["accepted"]
+
+
+@pytest.fixture(scope="module")
+def relief_rs(tmp_path_factory):
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.synth import SynthConfig
+    from hndr_classic.synth.bundle import render_bundle
+
+    cfg = SynthConfig("relief", num_frames=12, seed=11, scale=4, motion="smooth",
+                      readout_ms=15.0).with_exact_poses()
+    return load_bundle(render_bundle(cfg, tmp_path_factory.mktemp("rs") / "rs.npz"))
+
+
+def test_refine_classic_with_the_rolling_model(relief_rs):
+    """End to end on a rolling-shutter render (true poses stored): the model takes
+    the GT error well down, estimates the readout, and reports it."""
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.metrics import depth_metrics
+    from hndr_classic.result import RefineRequest
+
+    b = relief_rs
+    off = refine_classic(b, RefineRequest(progress=False))
+    on = refine_classic(b, RefineRequest(progress=False, overrides={"rolling_shutter": True}))
+    e_off = depth_metrics(off.depth, b.gt_depth)["gt_mae_mm"]
+    e_on = depth_metrics(on.depth, b.gt_depth)["gt_mae_mm"]
+    assert e_on < 0.6 * e_off, (e_on, e_off)
+    assert "readout_ms" not in off.extras
+    assert 10.0 < on.extras["readout_ms"] < 20.0
+    assert on.extras["readout_history"]
+    assert on.config["rolling_shutter"] is True

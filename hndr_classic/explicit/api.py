@@ -323,6 +323,7 @@ def _rolling_state(run: _Run):
     state.depth_hints = {lv: run.z_lidar(lv).astype(np.float32)
                          for lv in range(len(run.plan.shapes))}
     state.velocity_window = cfg.velocity_window
+    state.velocity_source = cfg.velocity_source
     state.correction_sigma = np.array([np.radians(cfg.velocity_sigma_deg_s)] * 3
                                       + [cfg.velocity_sigma_mm_s * 1e-3] * 3)
     return state

@@ -215,6 +215,9 @@ class ClassicConfig:
     velocity_window : int
         Frames on each side of the least-squares cubic whose slope is a frame's
         velocity (the refined pose path's derivative).
+    velocity_source : str
+        ``refined``: every frame's velocity from the current refined pose path
+        (refreshed after each pose step); ``stored``: from the stored path, once.
     velocity_iterations : int
         Gauss-Newton steps per pose round on each query frame's velocity correction
         (added to the velocity of the refined pose path; 0, the default: velocities
@@ -294,6 +297,7 @@ class ClassicConfig:
     estimate_readout: bool = True
     readout_iterations: int = 2
     velocity_window: int = 2
+    velocity_source: str = "refined"
     velocity_iterations: int = 0
     velocity_sigma_deg_s: float = 0.2
     velocity_sigma_mm_s: float = 3.0
@@ -311,6 +315,7 @@ _CHOICES = {
     "linear_solver": ("cg", "amg", "direct"),
     "readout_axis": ("u_desc", "u_asc", "v_asc", "v_desc"),
     "pose_line": ("middle", "first"),
+    "velocity_source": ("refined", "stored"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",

@@ -176,6 +176,9 @@ class RollingState:
     history: list = field(default_factory=list)
     #: Neighbours each side of the path-velocity fit.
     velocity_window: int = 2
+    #: ``"refined"``: velocities from the current (refined) poses; ``"stored"``: from
+    #: the stored path only, once.
+    velocity_source: str = "refined"
     #: Per-query-frame velocity corrections (added to the path's velocity).
     corrections: dict = field(default_factory=dict)
     #: Prior sigmas of a correction: rad/s (x3), then m/s (x3).
@@ -187,11 +190,17 @@ class RollingState:
         return RollingShutter(self.readout_s, self.image_shape, self.axis, self.pose_line)
 
     def refresh_velocities(self, current: dict[int, np.ndarray]) -> None:
-        """Velocities from the current relative poses (``current``) and the stored ones."""
+        """Velocities from the current relative poses (``current``) and the stored ones
+        (only the stored ones when ``velocity_source == "stored"``)."""
+        if self.velocity_source == "stored" and self.velocities and \
+                all(i in self.velocities for i in current):
+            return
         T_rel = dict(self.T_stored_rel)
-        T_rel.update(current)
+        if self.velocity_source != "stored":
+            T_rel.update(current)
         T_rel[0] = np.eye(4)
-        self.velocities = path_velocities(T_rel, self.timestamps, [0, *current],
+        frames = [0, *current] if self.velocity_source != "stored" else sorted(T_rel)
+        self.velocities = path_velocities(T_rel, self.timestamps, frames,
                                           self.velocity_window)
 
     def geometry(self, index: int, K_ref, T, K_qry, level: int) -> FrameGeometry:

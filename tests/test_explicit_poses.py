@@ -30,7 +30,9 @@ def relief_tracked(tmp_path_factory):
 
 
 def _setup(bundle, blur=1.0):
-    req = RefineRequest(progress=False)
+    # the global-shutter pose step (these bundles are global-shutter renders; the
+    # rolling-shutter model's own tests are in tests/test_explicit_rolling.py)
+    req = RefineRequest(progress=False, overrides={"rolling_shutter": False})
     plan = api._plan(bundle, req)
     run = api._load(bundle, plan, req)
     lv = 0

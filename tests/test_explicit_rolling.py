@@ -220,8 +220,8 @@ def test_refine_classic_with_the_rolling_model(relief_rs):
     from hndr_classic.result import RefineRequest
 
     b = relief_rs
-    off = refine_classic(b, RefineRequest(progress=False))
-    on = refine_classic(b, RefineRequest(progress=False, overrides={"rolling_shutter": True}))
+    off = refine_classic(b, RefineRequest(progress=False, overrides={"rolling_shutter": False}))
+    on = refine_classic(b, RefineRequest(progress=False))  # the default
     e_off = depth_metrics(off.depth, b.gt_depth)["gt_mae_mm"]
     e_on = depth_metrics(on.depth, b.gt_depth)["gt_mae_mm"]
     assert e_on < 0.6 * e_off, (e_on, e_off)
@@ -229,3 +229,30 @@ def test_refine_classic_with_the_rolling_model(relief_rs):
     assert 10.0 < on.extras["readout_ms"] < 20.0
     assert on.extras["readout_history"]
     assert on.config["rolling_shutter"] is True
+
+
+def test_global_shutter_bundle_drops_the_rolling_model(relief_rs, tmp_path):
+    """The same scene rendered with a global shutter: the coarse levels' readout
+    estimate falls below ``rolling_shutter_min_readout_ms`` and the pose level and
+    finer run without the per-line warps; the rolling-shutter render keeps them."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.result import RefineRequest
+    from hndr_classic.synth import SynthConfig
+    from hndr_classic.synth.bundle import render_bundle
+
+    gs = load_bundle(render_bundle(
+        SynthConfig("relief", num_frames=12, seed=11, scale=4, motion="smooth",
+                    readout_ms=0.0).with_exact_poses(), tmp_path / "gs.npz"))
+    req = RefineRequest(progress=False, overrides={"rolling_shutter": True})
+    r_gs = refine_classic(gs, req)
+    assert r_gs.extras["rolling_shutter_kept"] is False
+    assert r_gs.extras["rolling_shutter_readout_ms_at_decision"] < 5.0
+    assert "readout_ms" not in r_gs.extras  # no model past the decision
+    r_rs = refine_classic(relief_rs, req)
+    assert r_rs.extras["rolling_shutter_kept"] is True
+    assert r_rs.extras["rolling_shutter_readout_ms_at_decision"] > 5.0
+    # 0 keeps the model on a global-shutter bundle too
+    r_on = refine_classic(gs, RefineRequest(progress=False, overrides={
+        "rolling_shutter": True, "rolling_shutter_min_readout_ms": 0.0}))
+    assert "rolling_shutter_kept" not in r_on.extras and "readout_ms" in r_on.extras

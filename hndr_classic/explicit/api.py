@@ -186,6 +186,9 @@ class _Run:
     #: The search was repeated under refined poses on a finer level than the
     #: current one: the next level takes its winners as its starting depth there.
     reseed_pending: bool = False
+    #: The rolling-shutter model was kept past the coarse levels' readout estimate
+    #: (``None``: no decision was made).
+    rolling_kept: bool | None = None
     #: The plane sweep's discrete-posterior moments (for ``depth_std``).
     search_stats: dict | None = None
     #: The last solved level: ``(problem, weights, data terms, frame count)``.
@@ -551,12 +554,38 @@ def _reseed(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Lev
     return LevelState(dz=(z - base) / c, c=c, base=base, c0=state.c0)
 
 
+def _rolling_shutter_decision(run: _Run, estimated: bool) -> None:
+    """Keep the rolling-shutter model for the pose level and finer, or drop it.
+
+    Called once the coarser levels have estimated the readout time: an estimate
+    below ``rolling_shutter_min_readout_ms`` (half the lower end of phone sensors'
+    10-30 ms) says the bundle is global-shutter, or moves too little during a readout
+    for the lines' poses to differ, and the per-line warps (1.6-2x the solve time)
+    would buy nothing; the rest of the run is then global-shutter. A plan with no
+    level coarser than the pose level (``estimated=False``: a small image) has had
+    no chance to estimate it, and runs global-shutter rather than trust the prior's
+    20 ms on poses whose velocities may be pure tracking noise. Recorded in
+    ``run.timings["rolling_shutter_readout_ms_at_decision"]`` (NaN: not estimated)
+    and ``run.rolling_kept``.
+    """
+    cfg, state = run.cfg, run.poses.rolling
+    if state is None or not cfg.estimate_readout or cfg.rolling_shutter_min_readout_ms <= 0:
+        return
+    readout_ms = state.readout_s * 1e3 if estimated else float("nan")
+    run.timings["rolling_shutter_readout_ms_at_decision"] = readout_ms
+    run.rolling_kept = bool(estimated and readout_ms >= cfg.rolling_shutter_min_readout_ms)
+    if not run.rolling_kept:
+        run.poses.rolling = None
+
+
 def _level_loop(run: _Run):
     """Coarse-to-fine depth (and pose) refinement (stage 4)."""
     cfg, plan = run.cfg, run.plan
     logs: list[LevelLog] = []
     state = None
     for step, lv in enumerate(reversed(range(len(plan.shapes)))):
+        if lv == _pose_level(plan.shapes, cfg):
+            _rolling_shutter_decision(run, estimated=step > 0)
         z_lidar = run.z_lidar(lv)
         problem = run.problem(lv, z_lidar)
         wts = _level_weights(cfg, problem)
@@ -644,6 +673,8 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
                       + run.timings.get("uncertainty_sweep_seconds", 0.0),
                       uncertainty_noise_var=unc.noise_var,
                       uncertainty_log_scale_sigma=unc.log_scale_sigma)
+    if run.rolling_kept is not None:
+        extras["rolling_shutter_kept"] = run.rolling_kept
     if run.poses.rolling is not None:
         extras["readout_ms"] = run.poses.rolling.readout_s * 1e3
         extras["readout_history"] = run.poses.rolling.history

@@ -215,8 +215,11 @@ class ClassicConfig:
     rolling_shutter : bool
         Model the rolling shutter (``hndr_classic/explicit/rolling.py``): every line
         of every frame, the reference included, is projected from its own pose, the
-        frame's pose moved along its velocity for the line's time. ``False`` is a
-        global shutter (every pixel at the stored pose).
+        frame's pose moved along its velocity for the line's time. On by default
+        (every phone camera reads its lines out over time); a bundle whose coarse
+        readout estimate is below ``rolling_shutter_min_readout_ms`` continues with
+        a global shutter. ``False`` is a global shutter throughout (every pixel at
+        the stored pose).
     readout_ms : float
         Readout time (first line to last, ms): the start and the prior mean when it
         is estimated, the value used when it is not.
@@ -253,6 +256,12 @@ class ClassicConfig:
         (portrait columns from ``u = W - 1`` down, a portrait phone) by default.
     pose_line : str
         Line the stored pose refers to: ``middle`` (default) or ``first``.
+    rolling_shutter_min_readout_ms : float
+        With ``rolling_shutter`` and ``estimate_readout``: when the coarse levels'
+        readout estimate is below this (ms), the pose level and the finer ones run
+        with a global shutter (the bundle shows no rolling shutter; the per-line
+        warps would cost 1.6-2x the time for nothing). 5 ms is half the lower end
+        of phone sensors' 10-30 ms; 0 keeps the model on throughout.
     """
 
     patch_size: int = 11
@@ -312,7 +321,7 @@ class ClassicConfig:
     uncertainty_samples: int = 32
     uncertainty_max_pixels: int = 200_000
     uncertainty_lidar_scale_sigma: float = 0.0
-    rolling_shutter: bool = False
+    rolling_shutter: bool = True
     readout_ms: float = 20.0
     readout_sigma_ms: float = 10.0
     estimate_readout: bool = True
@@ -324,6 +333,7 @@ class ClassicConfig:
     velocity_sigma_mm_s: float = 3.0
     readout_axis: str = "u_desc"
     pose_line: str = "middle"
+    rolling_shutter_min_readout_ms: float = 5.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -345,7 +355,7 @@ _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
            "search_min_range_m", "pose_blur_px", "uncertainty_lidar_scale_sigma",
-           "readout_ms"}
+           "readout_ms", "rolling_shutter_min_readout_ms"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
@@ -374,7 +384,8 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "uncertainty_max_pixels": 1_000_000_000,
         "uncertainty_lidar_scale_sigma": 1.0, "readout_ms": 1000.0, "readout_sigma_ms": 1000.0,
         "readout_iterations": 100, "velocity_iterations": 100, "velocity_window": 60,
-        "velocity_sigma_deg_s": 1000.0, "velocity_sigma_mm_s": 10000.0}
+        "velocity_sigma_deg_s": 1000.0, "velocity_sigma_mm_s": 10000.0,
+        "rolling_shutter_min_readout_ms": 1000.0}
 #: Most entries of ``iterations`` and largest entry.
 _MAX_ITER_LEVELS, _MAX_ITERATIONS = 16, 1000
 

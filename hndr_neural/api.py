@@ -46,9 +46,12 @@ def prepare_trainer(bundle: Bundle, request: RefineRequest, cfg: NeuralConfig | 
     frames = select_frames(bundle, request.frames)
     require_parallax(bundle, frames)
     data = build_frame_data(bundle, frames, cfg.train.downscale, device)
+    z_lidar = None
+    if cfg.train.refine_poses and cfg.train.pose_scale_gauge:   # the gauge's LiDAR depth
+        z_lidar = z_avg(bundle, sorted(set(frames) | {0}))
     trainer = Trainer(data, cfg, seed=request.seed, work_dir=request.work_dir,
                       resume=request.resume, progress=request.progress,
-                      fingerprint=bundle_fingerprint(bundle, frames, cfg))
+                      fingerprint=bundle_fingerprint(bundle, frames, cfg), z_lidar=z_lidar)
     return trainer, frames
 
 
@@ -82,6 +85,8 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     if cfg.train.lidar_init == "constant_1m":   # no-LiDAR ablation: Z = 1 m
         assert bundle.image_shape is not None  # the trainer was built from its frames
         z0 = np.ones(bundle.image_shape, np.float32)
+    elif trainer.z_lidar is not None:   # computed for the scale gauge
+        z0 = trainer.z_lidar
     else:
         z0 = z_avg(bundle, sorted(set(frames) | {0}))
     depth, conf, offset = trainer.reconstruct(z0)

@@ -159,6 +159,72 @@ def bench(frames: int = 120, steps: int = 5, device: str = "auto", threads: int 
     return out
 
 
+def compare_presets(presets: list[str], bundle: str | None = None, frames: int = 30,
+                    rounds: int = 5, steps: int = 4, threads: int = 1, device: str = "cpu",
+                    overrides: dict | None = None) -> dict:
+    """Per-epoch cost of several presets, interleaved in one process.
+
+    Each round times ``steps`` optimisation steps and one per-epoch pass (median
+    filter of ``C``, the scale gauge with pose refinement) of every preset in turn,
+    in CPU seconds of this process (``time.process_time``, so a busy machine's
+    other jobs count less than in wall time), on the same 480x360 bundle. The
+    epoch is estimated as ``(frames - 1) * median step + median per-epoch pass``
+    and reported with its ratio to the first preset: the load changes between
+    rounds, not between the presets of a round.
+
+    Returns
+    -------
+    dict
+        ``presets`` (name -> step_s, epoch_pass_s, epoch_s, ratio), ``frames``,
+        ``rounds``, ``steps``, ``clock``.
+    """
+    import torch
+
+    from hndr_neural.synthetic import make_planes_bundle
+
+    overrides = {**(overrides or {}), "num_threads": threads}
+    clock = time.process_time if device == "cpu" else time.perf_counter
+    with tempfile.TemporaryDirectory(prefix="hndr_bench_neural_") as tmp:
+        path: str | Path | None = bundle
+        if path is None:
+            path = Path(tmp) / "b480.npz"
+            make_planes_bundle(path, num_frames=frames, image_shape=(480, 360),
+                               depth_shape=(256, 192), seed=0)
+        trainers = {}
+        for name in presets:
+            _, tr = make_trainer(path, frames, overrides, device, threads, name)
+            time_steps(tr, 0, warmup=2)
+            trainers[name] = tr
+        nq = next(iter(trainers.values())).data.num_query
+        step_t: dict[str, list[float]] = {n: [] for n in presets}
+        pass_t: dict[str, list[float]] = {n: [] for n in presets}
+        for _ in range(rounds):
+            for name, tr in trainers.items():
+                _sync(tr.device)
+                t0 = clock()
+                time_steps(tr, steps, warmup=0)
+                _sync(tr.device)
+                step_t[name].append((clock() - t0) / steps)
+                t0 = clock()
+                time_epoch_overhead(tr)
+                if tr.gauge:
+                    tr.apply_scale_gauge()
+                _sync(tr.device)
+                pass_t[name].append(clock() - t0)
+        del trainers
+        torch_threads = torch.get_num_threads()
+    out: dict = {"frames": frames, "rounds": rounds, "steps": steps, "threads": torch_threads,
+                 "clock": "process_time" if device == "cpu" else "perf_counter", "presets": {}}
+    first = None
+    for name in presets:
+        st, ps = float(np.median(step_t[name])), float(np.median(pass_t[name]))
+        epoch = nq * st + ps
+        first = epoch if first is None else first
+        out["presets"][name] = {"step_s": st, "epoch_pass_s": ps, "epoch_s": epoch,
+                                "ratio": epoch / first}
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="hndr bench neural",
                                 description="seconds per epoch of the neural solver")
@@ -174,11 +240,32 @@ def main(argv=None) -> int:
     p.add_argument("--no-lowres", action="store_true", help="skip the 480x360 epoch")
     p.add_argument("--no-recon", action="store_true", help="skip full-size reconstruction")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--compare", default=None, metavar="P1,P2,...",
+                   help="time these presets interleaved in one process (480x360, CPU "
+                        "seconds) and print their per-epoch ratios to the first")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds (--compare)")
     args = p.parse_args(argv)
     if args.frames < 2:
         from hndr_classic.errors import HndrError
 
         raise HndrError(f"frames: need at least 2, got {args.frames}")
+    if args.compare is not None:
+        names = [n.strip() for n in args.compare.split(",") if n.strip()]
+        if not names or args.rounds < 1 or args.steps < 1:
+            from hndr_classic.errors import HndrError
+
+            raise HndrError("compare: needs preset names, --rounds >= 1 and --steps >= 1")
+        cmp = compare_presets(names, args.bundle, args.frames, args.rounds, args.steps,
+                              args.threads or 1, "cpu" if args.device == "auto" else args.device,
+                              {"refine_poses": True} if args.refine_poses else None)
+        if args.json:
+            print(json.dumps(cmp))
+        else:
+            for name, r in cmp["presets"].items():
+                print(f"{name:>10}: step {r['step_s']:.4f} s, per-epoch pass "
+                      f"{r['epoch_pass_s']:.4f} s, epoch {r['epoch_s']:.3f} s, "
+                      f"ratio {r['ratio']:.3f}")
+        return 0
     res = bench(args.frames, args.steps, args.device, args.threads, args.bundle,
                 full=not args.no_full, recon=not args.no_recon,
                 lowres_epoch=not args.no_lowres, median_size=args.median_size,

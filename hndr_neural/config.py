@@ -192,6 +192,20 @@ class TrainConfig:
         Coarse-to-fine (BARF-style): the MLP's positional-encoding frequencies
         are switched on one by one over this many epochs while the poses settle
         (0 = off).
+    pose_scale_gauge : bool
+        With ``refine_poses``: photometry sees only depth / baseline, so the
+        corrections' common path-scale component (along the stacked stored
+        translations) is projected out after every step, and once per epoch a
+        separate path-scale factor is set from the LiDAR ("LiDAR fixes the scale,
+        photometry the shape", as the explicit solver's gauge): the median ratio
+        of the model's depth to ``Z_avg`` on textured reference pixels, weighed
+        against the stored path's scale by ``lidar_scale_sigma`` vs
+        ``pose_sigma_t_frac``.
+    lidar_scale_sigma : float
+        Relative std of the LiDAR's global scale in the gauge (1 %, the explicit
+        solver's assumed accuracy class of phone time-of-flight depth).
+    gauge_pixels : int
+        Textured reference pixels the gauge queries the model at once per epoch.
     """
 
     epochs: int = 200
@@ -219,6 +233,9 @@ class TrainConfig:
     pose_lr: float = 0.2
     pose_noise_px: float = 2.0
     pose_warmup_epochs: int = 0
+    pose_scale_gauge: bool = True
+    lidar_scale_sigma: float = 0.01
+    gauge_pixels: int = 16384
 
 
 @dataclass
@@ -370,6 +387,12 @@ class NeuralConfig:
         _num(t.pose_lr, "train.pose_lr", 0.0, 10.0, strict_low=True)
         _num(t.pose_noise_px, "train.pose_noise_px", 0.0, None, strict_low=True)
         _int(t.pose_warmup_epochs, "train.pose_warmup_epochs", 0, 100000)
+        _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
+        _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
+        _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
+        if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
+            raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
+                              "path's scale by it; it must be positive with pose_scale_gauge")
         _choice(q.grid, "recon.grid", ("pixels", "notebook"))
         _int(q.rows, "recon.rows", 2, 1 << 15)
         _int(q.cols, "recon.cols", 2, 1 << 15)

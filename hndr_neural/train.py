@@ -36,6 +36,7 @@ from torch import nn
 
 from hndr_classic.atomic import atomic_open, atomic_path
 from hndr_classic.errors import ConfigError, HndrError
+from hndr_classic.explicit.poses import combined_scale, lidar_scale
 from hndr_classic.progress import progress_bar
 from hndr_neural.config import NeuralConfig
 from hndr_neural.data import FrameData
@@ -75,6 +76,7 @@ class DepthModel(nn.Module):
 
     conf_kernel: torch.Tensor  # buffers, registered in __init__
     pose_sigmas: torch.Tensor
+    path_scale: torch.Tensor
 
     def __init__(self, cfg: NeuralConfig, conf_init: np.ndarray,
                  pose_sigmas: np.ndarray | None = None):
@@ -97,6 +99,9 @@ class DepthModel(nn.Module):
             self.pose_delta = nn.ParameterList(
                 [nn.Parameter(torch.zeros(6)) for _ in range(len(pose_sigmas))])
             self.register_buffer("pose_sigmas", torch.as_tensor(pose_sigmas, dtype=torch.float32))
+            # The scale gauge's factor on every stored translation (a buffer: set
+            # from the LiDAR once per epoch, never by the gradient; checkpointed).
+            self.register_buffer("path_scale", torch.ones((), dtype=torch.float64))
 
     @property
     def conf_shape(self) -> tuple[int, int]:
@@ -154,11 +159,14 @@ class DepthModel(nn.Module):
 def relative_poses(model: DepthModel, data: FrameData, row: int,
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(T_qry_from_ref, T_ref_from_qry)`` of a row, with its learned correction
-    ``exp(xi) @ T_qry_from_ref`` when poses are refined (differentiable)."""
+    ``exp(xi) @ S(T_qry_from_ref)`` when poses are refined (differentiable), ``S``
+    scaling the stored translation by the gauge's ``model.path_scale``."""
     corr = model.pose_correction(row)
     if corr is None:
         return data.T_qry_from_ref[row], data.T_ref_from_qry[row]
-    T_qr = corr.to(data.T_qry_from_ref.dtype) @ data.T_qry_from_ref[row]
+    T_st = data.T_qry_from_ref[row].clone()
+    T_st[:3, 3] = T_st[:3, 3] * model.path_scale.to(T_st.dtype)
+    T_qr = corr.to(T_st.dtype) @ T_st
     R, t = T_qr[:3, :3], T_qr[:3, 3]
     Rt = R.T
     T_rq = torch.cat([torch.cat([Rt, -(Rt @ t)[:, None]], dim=1), T_qr[3:]], dim=0)
@@ -187,6 +195,54 @@ def pose_prior_sigmas(data: FrameData, cfg: NeuralConfig) -> np.ndarray:
     sig_t = t.pose_sigma_t_mm * 1e-3 + t.pose_sigma_t_frac * base
     sig_r = np.full_like(sig_t, math.radians(t.pose_sigma_rot_deg))
     return np.stack([sig_t, sig_r], axis=1)
+
+
+def remove_scale_component(t_corr: torch.Tensor, t_stored: torch.Tensor,
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project the common path-scale component out of translation corrections.
+
+    A left correction ``exp(xi) @ T`` moves a frame's translation to ``t + t_corr``
+    (plus ``w x t``, orthogonal to ``t``), so the least-squares path scale
+    ``sum (t + t_corr) . t / sum |t|^2`` (:meth:`hndr_classic.explicit.poses.PoseSet.path_scale`)
+    changes by ``s = sum t_corr . t / sum |t|^2``. Removing ``s t`` from every
+    frame leaves the path's scale to the gauge alone.
+
+    Parameters
+    ----------
+    t_corr : (N, 3) tensor
+        Translation corrections (metres, query-camera frame).
+    t_stored : (N, 3) tensor
+        The translations they correct (rows of zeros, e.g. the reference, are
+        left untouched).
+
+    Returns
+    -------
+    t_proj : (N, 3) tensor
+        ``t_corr - s t_stored``; ``sum t_proj . t_stored = 0``.
+    s : scalar tensor
+        The removed relative scale.
+    """
+    den = (t_stored * t_stored).sum()
+    if float(den) <= 0.0:
+        return t_corr, t_corr.new_zeros(())
+    s = (t_corr * t_stored).sum() / den
+    return t_corr - s * t_stored, s
+
+
+@torch.no_grad()
+def project_out_path_scale(model: DepthModel, data: FrameData) -> float:
+    """Apply :func:`remove_scale_component` to the model's corrections in place
+    (in their sigma units); returns the removed scale (0 without refinement)."""
+    if model.pose_delta is None or len(model.pose_delta) < 2:
+        return 0.0
+    sig_t = model.pose_sigmas[1:, 0].to(torch.float64)
+    p = torch.stack([q[:3] for q in list(model.pose_delta)[1:]]).to(torch.float64)
+    t_st = data.T_qry_from_ref[1:, :3, 3].to(torch.float64) * model.path_scale
+    t_proj, s = remove_scale_component(p * sig_t[:, None], t_st)
+    new = t_proj / sig_t[:, None]
+    for k, q in enumerate(list(model.pose_delta)[1:]):
+        q[:3] = new[k].to(q.dtype)
+    return float(s)
 
 
 def band_weights(cfg: NeuralConfig, epoch: float, device=None) -> torch.Tensor | None:
@@ -415,11 +471,15 @@ class Trainer:
     progress : bool
     fingerprint : dict, optional
         Identifies the bundle and frames; a checkpoint of another must not be resumed.
+    z_lidar : (H0, W0) array, optional
+        ``Z_avg`` at the bundle's image size: the scale gauge's LiDAR depth (with
+        ``train.refine_poses`` and ``train.pose_scale_gauge``). Without it the
+        gauge reads the reference frame's own phone depth.
     """
 
     def __init__(self, data: FrameData, cfg: NeuralConfig, seed: int = 0,
                  work_dir=None, resume: bool = False, progress: bool = True,
-                 fingerprint: dict | None = None):
+                 fingerprint: dict | None = None, z_lidar: np.ndarray | None = None):
         if resume and work_dir is None:
             raise ConfigError("resume: needs a work directory (--work-dir) holding the checkpoint")
         if data.num_query < 1:
@@ -456,6 +516,12 @@ class Trainer:
             self.weights = torch.full((K * K,), 1.0 / (K * K), dtype=dtype, device=self.device)
         else:
             self.weights = patch_weight_tensor(K, cfg.train.patch_sigma, self.device, dtype)
+        # no gauge in the no-LiDAR ablation: it would bring the LiDAR back in
+        self.gauge = (cfg.train.refine_poses and cfg.train.pose_scale_gauge
+                      and cfg.train.lidar_init == "lidar")
+        self.z_lidar = z_lidar
+        if self.gauge:
+            self.gauge_u, self.gauge_v, self.gauge_z = gauge_pixels(data, cfg, conf0, z_lidar)
         self.epoch = 0
         self.history: list[dict] = []
         if resume:
@@ -531,6 +597,39 @@ class Trainer:
             f.write(buf.getvalue())
 
     # --------------------------------------------------------------- training
+    @torch.no_grad()
+    def apply_scale_gauge(self) -> dict:
+        """Set the path scale from the LiDAR (the explicit solver's gauge,
+        :func:`hndr_classic.explicit.poses.combined_scale`).
+
+        The model's depth on the textured gauge pixels (photometry sets it: the
+        LiDAR term is ~100x weaker there) against the LiDAR gives ``s_lidar``
+        (:func:`~hndr_classic.explicit.poses.lidar_scale`, share 1); the current
+        path scale relative to the stored one is ``s_path`` (the corrections
+        carry none of it, :func:`project_out_path_scale`); the path is divided
+        by their inverse-variance log mean. The depth is not rescaled here: the
+        MLP follows the new baseline in the next steps.
+
+        Returns
+        -------
+        row : dict
+            ``lidar_scale``, ``path_scale`` (after the update) for the loss log.
+        """
+        t = self.cfg.train
+        bands = band_weights(self.cfg, self.epoch, self.device)
+        was_training = self.model.training
+        self.model.eval()
+        z, _ = query_depth(self.model, self.data, self.cfg, self.gauge_u, self.gauge_v,
+                           self.gauge_z, bands=bands)
+        self.model.train(was_training)
+        z_np = z.double().cpu().numpy()
+        zl_np = self.gauge_z.double().cpu().numpy()
+        s_l = lidar_scale(z_np, zl_np, np.ones_like(z_np))
+        s_p = float(self.model.path_scale)
+        g = combined_scale(s_l, s_p, t.lidar_scale_sigma, t.pose_sigma_t_frac)
+        self.model.path_scale.div_(g)
+        return {"lidar_scale": s_l, "path_scale": float(self.model.path_scale)}
+
     def train_epoch(self) -> dict:
         """One pass over the query frames (batch 1), then the median filter of ``C``
         and the learning-rate decay."""
@@ -553,6 +652,8 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             res.loss.backward()
             self.optimizer.step()
+            if self.gauge:
+                project_out_path_scale(self.model, self.data)
             photo_sum += res.photometric
             lidar_sum += res.lidar
             steps += 1
@@ -561,6 +662,7 @@ class Trainer:
                 self.model.confidence.copy_(
                     median_filter(self.model.confidence, cfg.confidence.median_size,
                                   padding=cfg.confidence.median_padding))
+        gauge_row = self.apply_scale_gauge() if self.gauge else {}
         self.scheduler.step()
         n = max(steps, 1)
         photometric = float(photo_sum)
@@ -574,6 +676,7 @@ class Trainer:
             "lr": lr,
             "steps": steps,
             "seconds": time.perf_counter() - t0,
+            **gauge_row,
         }
         self.history.append(row)
         return row
@@ -658,6 +761,98 @@ class Trainer:
                                  bands=band_weights(self.cfg, self.epoch, self.device))
 
 
+def gauge_pixels(data: FrameData, cfg: NeuralConfig, texture: np.ndarray,
+                 z_lidar: np.ndarray | None = None,
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The scale gauge's reference pixels and their LiDAR depth.
+
+    Pixels (working grid, inside the patch margin) whose texture (the confidence
+    initialisation, from the image alone) is at least half its maximum: there
+    the photometry sets the depth. At most ``train.gauge_pixels`` of them, evenly
+    strided in raster order.
+
+    Parameters
+    ----------
+    data : FrameData
+    cfg : NeuralConfig
+    texture : (H, W) array
+        The confidence initialisation at the working size.
+    z_lidar : (H0, W0) array, optional
+        ``Z_avg`` at the bundle's image size (sampled area-aligned); default the
+        reference frame's phone depth.
+
+    Returns
+    -------
+    u, v : (P,) tensors
+        Working-grid pixel centres.
+    z : (P,) tensor
+        LiDAR depth there, metres.
+    """
+    H, W = data.shape
+    tex = np.asarray(texture, np.float64)
+    tex = tex - tex.min()
+    m = int(math.ceil(cfg.patch_margin))
+    inner = np.zeros((H, W), bool)
+    inner[m:H - m, m:W - m] = True
+    ok = inner & (tex >= 0.5 * tex.max()) if tex.max() > 0 else inner
+    idx = np.flatnonzero(ok)
+    n = cfg.train.gauge_pixels
+    if idx.size > n:
+        idx = idx[np.linspace(0, idx.size - 1, n).round().astype(np.int64)]
+    dev, dtype = data.images.device, data.K.dtype
+    u = torch.from_numpy((idx % W).astype(np.float64)).to(dev, dtype)
+    v = torch.from_numpy((idx // W).astype(np.float64)).to(dev, dtype)
+    if z_lidar is None:
+        ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
+        z, _ = bilinear_sample(data.depths[0], data.depth_shape, ud, vd)
+    else:
+        zl = np.asarray(z_lidar, np.float32)
+        H0, W0 = zl.shape
+        s = H / H0
+        flat = torch.from_numpy(np.ascontiguousarray(zl)).reshape(-1).to(dev, dtype)
+        z, _ = bilinear_sample(flat, (H0, W0), (u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5)
+    return u, v, z
+
+
+def query_depth(model: DepthModel, data: FrameData, cfg: NeuralConfig, uw: torch.Tensor,
+                vw: torch.Tensor, z: torch.Tensor, jitter: torch.Tensor | None = None,
+                bands: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The model's depth at reference pixels (the reconstruction's query).
+
+    Parameters
+    ----------
+    uw, vw : (P,) tensors
+        Working-grid reference pixels.
+    z : (P,) tensor
+        Input depth (``Z_avg``) there.
+    jitter : (2, P) tensor, optional
+        Added to the MLP's pixel inputs (``recon.jitter``).
+
+    Returns
+    -------
+    depth : (P,) tensor
+        ``max(z + relu(C) dz, z_min)``.
+    confidence : (P,) tensor
+        ``relu(C)`` there.
+    """
+    if cfg.train.out_of_bounds == "zero":
+        rgb = sample_patches_zero_padded(data.images[0], data.shape, uw, vw, 1)[0][:, 0]
+    else:
+        rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
+    un, vn = uw, vw
+    if jitter is not None:
+        un, vn = uw + jitter[0], vw + jitter[1]
+    un, vn = normalise_pixels(un, vn, data.shape, cfg.model.coord_norm)
+    inputs = torch.stack([un, vn, z], dim=-1)
+    c = model.confidence_at(uw, vw)
+    dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None, bands)
+    if cfg.model.use_offsets:
+        zn = torch.clamp(z + c * dz, min=cfg.train.min_depth)
+    else:
+        zn = torch.clamp(dz, min=cfg.train.min_depth)
+    return zn, c
+
+
 @torch.no_grad()
 def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
                       cfg: NeuralConfig, chunk: int | None = None, seed: int = 0,
@@ -689,7 +884,6 @@ def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
         cols = ((torch.arange(W0, dtype=torch.float64) + 0.5) * s - 0.5).to(dev, dtype)
         all_rows = ((torch.arange(H0, dtype=torch.float64) + 0.5) * s - 0.5).to(dev, dtype)
     gen = epoch_generator(seed, -1) if rc.jitter else None
-    zero_pad = cfg.train.out_of_bounds == "zero"
     for r0 in range(0, R_out, rows_per_chunk):
         r1 = min(R_out, r0 + rows_per_chunk)
         vw, uw = torch.meshgrid(all_rows[r0:r1], cols, indexing="ij")
@@ -699,23 +893,11 @@ def reconstruct_depth(model: DepthModel, data: FrameData, z_init: np.ndarray,
             z, _ = bilinear_sample(z_flat, (H0, W0), (uw + 0.5) / s - 0.5, (vw + 0.5) / s - 0.5)
         else:
             z = z_flat[r0 * W0:r1 * W0]
-        if zero_pad:
-            rgb = sample_patches_zero_padded(data.images[0], data.shape, uw, vw, 1)[0][:, 0]
-        else:
-            rgb, _ = bilinear_sample(data.images[0], data.shape, uw, vw)
-        un, vn = uw, vw
+        jit = None
         if gen is not None:
             jit = (torch.randn((2, uw.numel()), generator=gen, dtype=torch.float64)
                    * cfg.train.jitter_px).to(dev, dtype)
-            un, vn = uw + jit[0], vw + jit[1]
-        un, vn = normalise_pixels(un, vn, data.shape, cfg.model.coord_norm)
-        inputs = torch.stack([un, vn, z], dim=-1)
-        c = model.confidence_at(uw, vw)
-        dz = model.mlp(inputs, rgb / 255.0 if cfg.model.use_rgb else None, bands)
-        if cfg.model.use_offsets:
-            zn = torch.clamp(z + c * dz, min=cfg.train.min_depth)
-        else:
-            zn = torch.clamp(dz, min=cfg.train.min_depth)
+        zn, c = query_depth(model, data, cfg, uw, vw, z, jit, bands)
         depth[r0:r1] = zn.reshape(r1 - r0, C_out).float().cpu().numpy()
         conf[r0:r1] = c.reshape(r1 - r0, C_out).float().cpu().numpy()
     if cmax < 0:

@@ -1,0 +1,166 @@
+"""The MLP's pose-refinement scale gauge: the corrections carry no path scale, and
+the path scale is set from the LiDAR (docs/neural-solver.md, "Pose refinement")."""
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hndr_classic.bundle import load_bundle  # noqa: E402
+from hndr_classic.errors import ConfigError  # noqa: E402
+from hndr_classic.lidar import z_avg  # noqa: E402
+from hndr_neural.config import load_config  # noqa: E402
+from hndr_neural.data import build_frame_data  # noqa: E402
+from hndr_neural.synthetic import make_planes_bundle  # noqa: E402
+from hndr_neural.train import (  # noqa: E402
+    Trainer,
+    project_out_path_scale,
+    refined_poses,
+    remove_scale_component,
+)
+
+FAST = {"num_samples": 256, "num_threads": 1}
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    path = tmp_path_factory.mktemp("gauge") / "b.npz"
+    make_planes_bundle(path, num_frames=8, image_shape=(96, 72), depth_shape=(64, 48),
+                       baseline_mm=15.0, seed=3)
+    return load_bundle(path)
+
+
+def _path_scale(T_now: np.ndarray, T_stored: np.ndarray) -> float:
+    """Least-squares ratio of current to stored translations (PoseSet.path_scale)."""
+    a, b = T_now[1:, :3, 3], T_stored[1:, :3, 3]
+    return float((a * b).sum() / (b * b).sum())
+
+
+def _scaled_path(data, factor: float):
+    """The frame data with every stored translation multiplied by ``factor`` (a
+    known path-scale error; the images and depths are unchanged)."""
+    T = data.T_qry_from_ref.clone()
+    T[1:, :3, 3] *= factor
+    data.T_qry_from_ref = T
+    data.T_ref_from_qry = torch.linalg.inv(T.double()).to(T.dtype)
+    return data
+
+
+def test_remove_scale_component_hand_values():
+    t_st = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], dtype=torch.float64)
+    t_c = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.3, 0.0], [0.1, 0.4, 0.7]], dtype=torch.float64)
+    out, s = remove_scale_component(t_c, t_st)
+    # s = (0.5 * 1 + 0.4 * 2) / (1 + 4) = 0.26
+    assert float(s) == pytest.approx(0.26)
+    assert out.numpy() == pytest.approx(np.array([[0, 0, 0], [0.24, 0.3, 0], [0.1, -0.12, 0.7]]))
+    assert float((out * t_st).sum()) == pytest.approx(0.0, abs=1e-15)
+    # a pure path-scale correction is removed entirely; an orthogonal one is kept
+    pure, s2 = remove_scale_component(0.02 * t_st, t_st)
+    assert float(s2) == pytest.approx(0.02) and float(pure.abs().max()) < 1e-15
+    keep, s3 = remove_scale_component(out, t_st)
+    assert abs(float(s3)) < 1e-15 and torch.allclose(keep, out)
+
+
+@pytest.mark.parametrize("gauge", [True, False])
+def test_corrections_carry_no_path_scale_after_steps(bundle, gauge):
+    """After real training steps the refined poses' path scale is exactly the gauge's
+    factor (the corrections' common component is projected out); without the gauge
+    the corrections do move the path scale (so the check can fail)."""
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": True,
+                                          "pose_scale_gauge": gauge, "pose_lr": 2.0})
+    data = build_frame_data(bundle, list(range(1, bundle.num_frames)), 1)
+    T_stored = data.T_qry_from_ref.double().numpy().copy()
+    tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z_avg(bundle))
+    tr.train(2)
+    T_now = refined_poses(tr.model, data)
+    moved = np.abs(T_now[1:, :3, 3] - T_stored[1:, :3, 3] * float(tr.model.path_scale)).max()
+    assert moved > 1e-6                      # the corrections are not zero
+    rel = _path_scale(T_now, T_stored) / float(tr.model.path_scale) - 1.0
+    if gauge:
+        assert abs(rel) < 1e-6, rel
+        assert len(tr.history) == 2 and "path_scale" in tr.history[-1]
+        assert float(tr.model.path_scale) == pytest.approx(tr.history[-1]["path_scale"])
+    else:
+        assert abs(rel) > 1e-4, rel
+        assert float(tr.model.path_scale) == 1.0 and "path_scale" not in tr.history[-1]
+
+
+def test_projection_removes_an_injected_scale_component(bundle):
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": True})
+    data = build_frame_data(bundle, list(range(1, bundle.num_frames)), 1)
+    tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z_avg(bundle))
+    sig = tr.model.pose_sigmas[:, 0].double()
+    with torch.no_grad():   # every correction = +3 % of its stored translation
+        for row in range(1, data.num_query + 1):
+            t = data.T_qry_from_ref[row, :3, 3].double()
+            tr.model.pose_delta[row][:3] = (0.03 * t / sig[row]).float()
+    T0 = data.T_qry_from_ref.double().numpy()
+    assert _path_scale(refined_poses(tr.model, data), T0) == pytest.approx(1.03, abs=1e-6)
+    s = project_out_path_scale(tr.model, data)
+    assert s == pytest.approx(0.03, rel=1e-5)
+    assert _path_scale(refined_poses(tr.model, data), T0) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_gauge_step_is_the_lidar_path_log_mean(bundle):
+    """A model whose depth is Z_avg + 2 cm everywhere (C = 1, constant MLP output):
+    s_lidar = median((z + 0.02) / z) over the gauge pixels, and the path is divided
+    by exp((w_l log s_lidar + w_p log 1) / (w_l + w_p)) with w = sigma^-2."""
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": True,
+                                          "lidar_scale_sigma": 0.01, "pose_sigma_t_frac": 0.03})
+    data = build_frame_data(bundle, list(range(1, bundle.num_frames)), 1)
+    tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z_avg(bundle))
+    last = tr.model.mlp.net[-1]
+    with torch.no_grad():
+        tr.model.confidence.fill_(1.0)
+        last.weight.zero_()
+        last.bias.fill_(0.02)
+    z = tr.gauge_z.double().numpy()
+    assert z.size > 100
+    s_expected = float(np.median((z + 0.02) / z))
+    assert s_expected > 1.02               # a real scale error to correct
+    row = tr.apply_scale_gauge()
+    assert row["lidar_scale"] == pytest.approx(s_expected, rel=1e-6)
+    wl, wp = 0.01 ** -2, 0.03 ** -2
+    g = math.exp(wl * math.log(s_expected) / (wl + wp))
+    assert row["path_scale"] == pytest.approx(1.0 / g, rel=1e-6)
+    assert row["path_scale"] == pytest.approx(s_expected ** -0.9, rel=1e-6)
+    # the stored path weighs back in: a second step at the same depth moves less
+    row2 = tr.apply_scale_gauge()
+    assert row["path_scale"] > row2["path_scale"] > row["path_scale"] ** 2
+
+
+def test_gauge_restores_a_known_path_scale_error(bundle):
+    """Stored path 6 % too short on a small bundle with exact images: with the gauge
+    the learned path scale moves most of the way back to 1 / 0.94 and the depth's
+    mean error shrinks; without it the depth follows the short path."""
+    z0 = z_avg(bundle)
+    gt = bundle.gt_depth
+    ok = np.isfinite(gt)
+    out = {}
+    for gauge in (True, False):
+        cfg = load_config("quick", overrides={**FAST, "epochs": 12, "refine_poses": True,
+                                              "pose_scale_gauge": gauge})
+        data = _scaled_path(build_frame_data(bundle, list(range(1, bundle.num_frames)), 1), 0.94)
+        T_short = data.T_qry_from_ref.double().numpy().copy()
+        tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z0)
+        tr.train()
+        depth, _, _ = tr.reconstruct(z0)
+        out[gauge] = (_path_scale(refined_poses(tr.model, data), T_short),
+                      float(np.mean((depth - gt)[ok])))
+    (scale_on, bias_on), (scale_off, bias_off) = out[True], out[False]
+    truth = 1.0 / 0.94
+    assert abs(scale_on - truth) < 0.5 * abs(1.0 - truth), out
+    assert abs(scale_off - truth) > abs(scale_on - truth), out
+    assert abs(bias_on) < abs(bias_off), out
+
+
+def test_gauge_config_validation():
+    with pytest.raises(ConfigError, match="train.lidar_scale_sigma"):
+        load_config("quick", overrides={"lidar_scale_sigma": 0.0})
+    with pytest.raises(ConfigError, match="train.gauge_pixels"):
+        load_config("quick", overrides={"gauge_pixels": 3})
+    with pytest.raises(ConfigError, match="train.pose_sigma_t_frac"):
+        load_config("quick", overrides={"refine_poses": True, "pose_sigma_t_frac": 0.0})
+    assert load_config("quick", overrides={"pose_sigma_t_frac": 0.0}).train.pose_sigma_t_frac == 0

@@ -164,3 +164,38 @@ def test_gauge_config_validation():
     with pytest.raises(ConfigError, match="train.pose_sigma_t_frac"):
         load_config("quick", overrides={"refine_poses": True, "pose_sigma_t_frac": 0.0})
     assert load_config("quick", overrides={"pose_sigma_t_frac": 0.0}).train.pose_sigma_t_frac == 0
+
+
+def test_resume_with_gauge_restores_the_path_scale(bundle, tmp_path):
+    """The gauge's path scale is checkpointed: a run interrupted after epoch 1 and
+    resumed ends with the same weights, corrections and path scale."""
+    from hndr_classic.result import RefineRequest
+    from hndr_neural.api import prepare_trainer
+
+    ov = {**FAST, "epochs": 3, "refine_poses": True}
+
+    def req(name, resume=False):
+        return RefineRequest(preset="quick", overrides=ov, progress=False, seed=2,
+                             work_dir=str(tmp_path / name), resume=resume)
+
+    full, _ = prepare_trainer(bundle, req("full"))
+    full.train()
+    assert float(full.model.path_scale) != 1.0   # the gauge moved it
+
+    class Stop(Exception):
+        pass
+
+    def stop(trainer):
+        if trainer.epoch == 1:
+            raise Stop
+
+    part, _ = prepare_trainer(bundle, req("run"))
+    with pytest.raises(Stop):
+        part.train(on_epoch_end=stop)
+    resumed, _ = prepare_trainer(bundle, req("run", resume=True))
+    assert resumed.epoch == 1
+    assert float(resumed.model.path_scale) == pytest.approx(part.history[0]["path_scale"])
+    resumed.train()
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k

@@ -141,8 +141,8 @@ def test_bias_initialisation():
     ours = OffsetMLP(load_config("paper").model)
     first = code.net[0]
     bound = 1 / math.sqrt(first.in_features)
-    assert float(first.bias.abs().max()) <= bound and float(first.bias.abs().max()) > 0.5 * bound
-    assert all(float(m.bias.abs().max()) == 0.0 for m in ours.net if isinstance(m, torch.nn.Linear))
+    assert float(first.bias.detach().abs().max()) <= bound and float(first.bias.detach().abs().max()) > 0.5 * bound
+    assert all(float(m.bias.detach().abs().max()) == 0.0 for m in ours.net if isinstance(m, torch.nn.Linear))
 
 
 def test_uniform_loss_weights_and_code_sample_region(bundle):

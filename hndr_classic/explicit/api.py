@@ -771,7 +771,13 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     plan = _plan(bundle, request)
     t_start = time.perf_counter()
     run = _load(bundle, plan, request)
+    # the first plane sweep runs before any level has estimated the readout time:
+    # under the prior's 20 ms a global-shutter bundle's edges were misplaced (full
+    # resolution tabletop 6.88 -> 7.27 mm), so it sees a global shutter; the sweep
+    # repeated at the pose level (pose_research) uses the model if it was kept
+    rolling, run.poses.rolling = run.poses.rolling, None
     accepted = _search(run)
+    run.poses.rolling = rolling
     state, logs = _level_loop(run)
     run.bar.close()
     return _output(run, state, logs, accepted, t_start)

@@ -220,8 +220,8 @@ def test_pose_correction_parametrisation_and_prior_sigmas(bundle):
                   [0, 0, 0, 1]])
     np.testing.assert_allclose(T.numpy(), C @ data.T_qry_from_ref[2].numpy(), atol=1e-12)
     np.testing.assert_allclose((T @ Tinv).numpy(), np.eye(4), atol=1e-12)
-    assert float(model.pose_prior(2)) == pytest.approx(0.5 * 5)
-    assert float(model.pose_prior(0)) == 0.0
+    assert float(model.pose_prior(2).detach()) == pytest.approx(0.5 * 5)
+    assert float(model.pose_prior(0).detach()) == 0.0
 
 
 def test_coarse_to_fine_band_weights():

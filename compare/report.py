@@ -94,15 +94,10 @@ def depth_edge_mask(depth: np.ndarray, rel_jump: float = EDGE_REL_JUMP,
     """
     import cv2
 
+    from hndr_classic.metrics import depth_jumps
+
     d = np.asarray(depth, dtype=np.float64)
-    jump = np.zeros(d.shape, bool)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dv = np.abs(np.diff(d, axis=0)) / np.minimum(d[1:], d[:-1])
-        du = np.abs(np.diff(d, axis=1)) / np.minimum(d[:, 1:], d[:, :-1])
-    jump[1:] |= dv > rel_jump
-    jump[:-1] |= dv > rel_jump
-    jump[:, 1:] |= du > rel_jump
-    jump[:, :-1] |= du > rel_jump
+    jump = depth_jumps(d, rel_jump)
     r = edge_radius_px(d.shape) if radius is None else radius
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     return cv2.dilate(jump.astype(np.uint8), kernel).astype(bool)

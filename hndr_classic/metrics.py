@@ -131,6 +131,32 @@ UNC_EDGE_REL_JUMP = 0.01
 SPARSIFICATION_STEPS = np.linspace(0.0, 0.95, 20)
 
 
+def depth_jumps(depth: np.ndarray, rel_jump: float) -> np.ndarray:
+    """Pixels on either side of a relative depth jump to a 4-neighbour.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        Metres (NaN compares as no jump).
+    rel_jump : float
+        ``|z_a - z_b| / min(z_a, z_b)`` above which the pair is an edge.
+
+    Returns
+    -------
+    jump : (H, W) bool array
+    """
+    d = np.asarray(depth, np.float64)
+    jump = np.zeros(d.shape, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dv = np.abs(np.diff(d, axis=0)) / np.minimum(d[1:], d[:-1])
+        du = np.abs(np.diff(d, axis=1)) / np.minimum(d[:, 1:], d[:, :-1])
+    jump[1:] |= dv > rel_jump
+    jump[:-1] |= dv > rel_jump
+    jump[:, 1:] |= du > rel_jump
+    jump[:, :-1] |= du > rel_jump
+    return jump
+
+
 def near_depth_edge(gt_depth: np.ndarray, radius: int | None = None,
                     rel_jump: float = UNC_EDGE_REL_JUMP) -> np.ndarray:
     """Pixels within ``radius`` of a jump of the true depth (relative, 4-neighbours).
@@ -151,14 +177,7 @@ def near_depth_edge(gt_depth: np.ndarray, radius: int | None = None,
     d = np.asarray(gt_depth, np.float64)
     if radius is None:
         radius = max(1, int(round(UNC_EDGE_RADIUS_PX_AT_360 * d.shape[1] / 360)))
-    jump = np.zeros(d.shape, bool)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dv = np.abs(np.diff(d, axis=0)) / np.minimum(d[1:], d[:-1])
-        du = np.abs(np.diff(d, axis=1)) / np.minimum(d[:, 1:], d[:, :-1])
-    jump[1:] |= dv > rel_jump
-    jump[:-1] |= dv > rel_jump
-    jump[:, 1:] |= du > rel_jump
-    jump[:, :-1] |= du > rel_jump
+    jump = depth_jumps(d, rel_jump)
     if not jump.any():
         return jump
     return ndimage.distance_transform_edt(~jump) <= radius

@@ -584,6 +584,10 @@ def _level_loop(run: _Run):
     logs: list[LevelLog] = []
     state = None
     for step, lv in enumerate(reversed(range(len(plan.shapes)))):
+        # only the finest level's system is read (by _uncertainty): release the
+        # coarser one before this level builds its own (at full resolution the
+        # 960x720 problem was kept alive through the 1920x1440 solve)
+        run.last_level = None
         if lv == _pose_level(plan.shapes, cfg):
             _rolling_shutter_decision(run, estimated=step > 0)
         z_lidar = run.z_lidar(lv)
@@ -630,9 +634,10 @@ def _level_loop(run: _Run):
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
         logs.append(log)
-        run.last_level = (problem, wts, d, len(idx), state.c.copy())
-        if cfg.uncertainty and plan.shapes[lv][0] * plan.shapes[lv][1] <= cfg.uncertainty_max_pixels:
-            run.unc_level = run.last_level
+        if cfg.uncertainty:
+            run.last_level = (problem, wts, d, len(idx), state.c.copy())
+            if plan.shapes[lv][0] * plan.shapes[lv][1] <= cfg.uncertainty_max_pixels:
+                run.unc_level = run.last_level
     return state, logs
 
 

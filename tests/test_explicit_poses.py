@@ -113,8 +113,85 @@ def test_scale_gauge_combines_lidar_and_path():
     T = np.eye(4)
     T[:3, 3] = [3e-3, 1e-3, 0]
     ps = P.PoseSet({1: P.FramePose(1, T.copy(), T.copy(), prior)}, [np.eye(3)], {1: [np.eye(3)]})
-    assert P.fix_scale(ps, z, z_l, np.ones_like(z), 0.01, 0.03) == pytest.approx(g)
+    g_applied, dgamma = P.fix_scale(ps, z, z_l, np.ones_like(z), 0.01, 0.03)
+    assert g_applied == pytest.approx(g)
+    assert dgamma == 0.0
     np.testing.assert_allclose(ps.frames[1].T[:3, 3], T[:3, 3] / g)
+
+
+def _mode_pose_set(rng, n=8, sigma_rot_deg=0.01):
+    frames = {}
+    for i in range(1, n + 1):
+        T = np.eye(4)
+        T[:3, :3] = P.so3_exp(rng.normal(0, 2e-3, 3))
+        T[:3, 3] = rng.normal(0, 2e-3, 3)
+        frames[i] = P.FramePose(i, T.copy(), T.copy(), P.PosePrior(np.radians(sigma_rot_deg), 2e-4))
+    return P.PoseSet(frames, [np.eye(3)], {i: [np.eye(3)] for i in frames})
+
+
+def test_inverse_depth_mode_keeps_the_image_centre_in_place():
+    # an inverse-depth offset gamma and the rotation gamma * m move the centre of
+    # the image alike (exact to first order when t_z = 0): derived in
+    # inverse_depth_mode's docstring, checked here by projection
+    from hndr_classic.geometry.projection import reproject
+
+    K = np.array([[1400.0, 0, 720], [0, 1400.0, 960], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = P.so3_exp(np.array([1e-3, -2e-3, 5e-4]))
+    T[:3, 3] = [2e-3, -1.5e-3, 0.0]
+    px = np.array([[720.0, 960.0], [730.0, 950.0]])
+    z = np.array([0.4, 0.45])
+    gamma = 0.02  # 1/m: 0.8 % of the depth at 0.4 m
+    z_shift = z / (1 + gamma * z)
+    T_mode = P.apply_correction(np.r_[gamma * P.inverse_depth_mode(T), 0, 0, 0], T)
+    p0 = reproject(px, z, K, T, K)[0]
+    moved = np.abs(reproject(px, z_shift, K, T, K)[0] - p0).max()
+    back = np.abs(reproject(px, z_shift, K, T_mode, K)[0] - p0).max()
+    assert moved > 0.03  # pixels: the offset alone is visible
+    assert back < 0.02 * moved
+
+
+def test_gamma_state_round_trip_and_prior_width():
+    ps = _mode_pose_set(np.random.default_rng(4))
+    assert P.gamma_state(ps)[0] == pytest.approx(0.0, abs=1e-12)
+    P.apply_gamma(ps, 0.05)
+    gamma, sigma = P.gamma_state(ps)
+    assert gamma == pytest.approx(0.05, rel=1e-3)
+    # the prior width against draws of the rotation error it models: each
+    # frame's correction independent, with the pose step's rotation prior
+    rng = np.random.default_rng(5)
+    ps = _mode_pose_set(rng)
+    sig = np.radians(0.01)
+    draws = []
+    for _ in range(3000):
+        for fp in ps.frames.values():
+            fp.T = P.apply_correction(np.r_[rng.normal(0, sig, 3), 0, 0, 0], fp.T_stored)
+        draws.append(P.gamma_state(ps)[0])
+    assert np.std(draws) == pytest.approx(P.gamma_state(ps)[1], rel=0.06)
+
+
+def test_split_gauge_is_the_map_of_its_three_terms():
+    from scipy.optimize import minimize
+
+    args = (0.03, 0.01, -0.004, 0.01, 0.03, 0.008)
+    u, v = P.split_gauge(*args)
+    ls_l, ls_p, a, sl, sp, sa = args
+
+    def cost(x):
+        return ((ls_p - x[0]) / sp) ** 2 + ((a + x[1]) / sa) ** 2 \
+            + ((ls_l - x[0] - x[1]) / sl) ** 2
+
+    ref = minimize(cost, [0.0, 0.0], tol=1e-14).x
+    np.testing.assert_allclose([u, v], ref, atol=1e-7)
+    # no rotation prior information: the scale-only gauge
+    u_inf, v_inf = P.split_gauge(0.03, 0.01, 0.0, 0.01, 0.03, float("inf"))
+    assert v_inf == 0.0
+    assert np.exp(u_inf) == pytest.approx(P.combined_scale(np.exp(0.03), np.exp(0.01), 0.01, 0.03))
+    # a disagreement the rotation mode caused is given back to it: the path is
+    # already at its stored scale and the rotations sit 2 % along the mode
+    u2, v2 = P.split_gauge(0.02, 0.0, -0.02, 0.01, 0.03, 0.008)
+    assert v2 == pytest.approx(0.02, abs=2e-3)
+    assert abs(u2) < 2e-3
 
 
 def test_refining_poses_beats_trusting_them(relief_tracked):

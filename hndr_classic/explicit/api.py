@@ -183,6 +183,9 @@ class _Run:
     #: hypotheses are photometric depths found under the stored poses, so they
     #: scale with it.
     search_scale: float = 1.0
+    #: Inverse-depth offset (1/m) the gauge's rotation mode has applied since (after
+    #: ``search_scale``).
+    search_gamma: float = 0.0
     #: The search was repeated under refined poses on a finer level than the
     #: current one: the next level takes its winners as its starting depth there.
     reseed_pending: bool = False
@@ -207,7 +210,9 @@ class _Run:
         """``Z_s`` on level ``lv`` (its photometric pixels rescaled by the gauge)."""
         if self.z_search is None or self.search_accepted is None:
             return None
-        z = np.where(self.search_accepted, self.z_search * self.search_scale, self.z_search)
+        zs = self.z_search * self.search_scale
+        zs = zs / (1.0 + self.search_gamma * zs)
+        z = np.where(self.search_accepted, zs, self.z_search)
         return z if lv == self.search_lv else _resize_depth(z, self.plan.shapes[lv])
 
     @property
@@ -423,14 +428,19 @@ def _gauge(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Leve
     # against the phone depth itself (Z_avg), not the LiDAR target Z_s: near depth
     # edges Z_s holds the plane sweep's photometric winners, found under the
     # stored poses and so carrying their path-scale error
-    g = pose_step.fix_scale(run.poses, z, run.z_lidar(lv), share, cfg.lidar_scale_sigma,
-                            cfg.pose_sigma_rel)
+    g, dgamma = pose_step.fix_scale(run.poses, z, run.z_lidar(lv), share,
+                                    cfg.lidar_scale_sigma, cfg.pose_sigma_rel,
+                                    gamma_mode=cfg.pose_gauge == "scale_gamma")
     # the photometric share c0 of each pixel's depth scales with the path;
     # textureless pixels stay with the LiDAR term, which is not scale-invariant
     # (rescaling them too left a large low-texture table 2.5 % off the LiDAR)
     z_new = z * (1.0 + share * (1.0 / g - 1.0))
+    if dgamma:
+        # the rotation mode's photometric twin: an inverse-depth offset
+        z_new = z_new + share * (z_new / (1.0 + dgamma * z_new) - z_new)
     if run.z_search is not None and cfg.use_offsets:
         run.search_scale /= g
+        run.search_gamma = run.search_gamma * g + dgamma
         base = run.search_depth(lv)
         assert base is not None
         if problem.z_lidar is state.base:  # lidar_target "search": the same array
@@ -493,6 +503,7 @@ def _search(run: _Run) -> float:
                                                     + run.search_stats["seconds"])
     run.z_search, run.search_lv, run.search_accepted = z_search, search_lv, acc
     run.search_scale = 1.0  # these winners are found under the current poses
+    run.search_gamma = 0.0
     return float(acc.mean())
 
 

@@ -195,6 +195,12 @@ class ClassicConfig:
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
         phone time-of-flight depth at tabletop range, not measured here).
+    pose_gauge : str
+        ``"scale_gamma"``: the gauge splits the LiDAR's disagreement between the
+        path scale and the inverse-depth / rotation mode
+        (:func:`~hndr_classic.explicit.poses.split_gauge`), each held by its prior
+        (``pose_sigma_rel``, and ``pose_sigma_rot_deg`` over the frames'
+        baselines); ``"scale"``: the path scale takes all of it.
     uncertainty : bool
         Compute ``depth_std``, the per-pixel posterior standard deviation of the
         depth (``hndr_classic/explicit/uncertainty.py``; docs/explicit-solver.md,
@@ -317,6 +323,7 @@ class ClassicConfig:
     pose_blur_px: float = 2.0
     pose_research: bool = True
     lidar_scale_sigma: float = 0.01
+    pose_gauge: str = "scale_gamma"
     uncertainty: bool = True
     uncertainty_samples: int = 32
     uncertainty_max_pixels: int = 200_000
@@ -347,6 +354,7 @@ _CHOICES = {
     "readout_axis": ("u_desc", "u_asc", "v_asc", "v_desc"),
     "pose_line": ("middle", "first"),
     "velocity_source": ("refined", "stored"),
+    "pose_gauge": ("scale", "scale_gamma"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",

@@ -452,17 +452,132 @@ def combined_scale(s_lidar: float, s_path: float, lidar_sigma: float, path_sigma
     return float(np.exp((wl * np.log(s_lidar) + wp * np.log(s_path)) / (wl + wp)))
 
 
+def inverse_depth_mode(T_qry_from_ref: np.ndarray) -> np.ndarray:
+    """Rotation per unit inverse-depth offset that keeps a frame's image in place.
+
+    Adding ``gamma`` (1/m) to every pixel's inverse depth moves the image of frame
+    ``i`` by ``f gamma (t_x, t_y)`` (at the image centre; ``t`` the translation of
+    ``T_qry_from_ref``); the left rotation ``omega = gamma (t_y, -t_x, 0)`` moves it
+    back. The pair is invisible to photometry up to the ``t_z`` divergence and the
+    field-of-view terms, so a rotation error along it reads as a depth offset.
+
+    Parameters
+    ----------
+    T_qry_from_ref : (4, 4) array
+
+    Returns
+    -------
+    m : (3,) float64 array
+        ``omega`` per unit ``gamma`` (rad m).
+    """
+    t = np.asarray(T_qry_from_ref, np.float64)[:3, 3]
+    return np.array([t[1], -t[0], 0.0])
+
+
+def gamma_state(poses: PoseSet) -> tuple[float, float]:
+    """Where the rotations sit along the inverse-depth mode, and its prior width.
+
+    Returns
+    -------
+    gamma : float
+        Least-squares coefficient (1/m) of the current rotation corrections (from
+        the stored rotations) along :func:`inverse_depth_mode`, weighted by the
+        frames' rotation precisions.
+    sigma_gamma : float
+        Its standard deviation under the per-frame rotation priors (1/m),
+        independent per frame as in the pose step. Frame 0's own error, which
+        every relative pose shares, is left out on purpose: a common rotation
+        error projects onto the mode through the mean baseline, so counting it
+        widens this prior several times, and the gauge then leaves the stored
+        path scale in place and moves the rotations instead (measured, relief
+        480x360 seed 57: 1.11 -> 1.31 mm, the path left at +5.2 %).
+    """
+    num = den = 0.0
+    for fp in poses.frames.values():
+        m = inverse_depth_mode(fp.T)
+        w = fp.prior.sigma_rot_rad ** -2
+        num += w * float(fp.xi[:3] @ m)
+        den += w * float(m @ m)
+    if den <= 0:
+        return 0.0, float("inf")
+    return num / den, den ** -0.5
+
+
+def apply_gamma(poses: PoseSet, dgamma: float) -> None:
+    """Rotate every frame along :func:`inverse_depth_mode` by ``dgamma`` (1/m)."""
+    for fp in poses.frames.values():
+        fp.T = apply_correction(np.concatenate([dgamma * inverse_depth_mode(fp.T),
+                                                np.zeros(3)]), fp.T)
+
+
+def split_gauge(log_s_lidar: float, log_s_path: float, a_now: float, lidar_sigma: float,
+                path_sigma: float, a_sigma: float) -> tuple[float, float]:
+    """MAP split of the LiDAR's depth disagreement between path scale and rotation mode.
+
+    Two moves leave the images (nearly) unchanged and change the depth level: the
+    path scale (depth times ``exp(-u)``) and the inverse-depth mode (depth times
+    ``1 - v`` at the median depth). The LiDAR sees only their sum; each has a prior
+    about the stored poses. Minimises
+    ``(log_s_path - u)^2 / path_sigma^2 + (a_now + v)^2 / a_sigma^2
+    + (log_s_lidar - u - v)^2 / lidar_sigma^2``.
+
+    Parameters
+    ----------
+    log_s_lidar : float
+        Log of the LiDAR vote (how much deeper than the LiDAR the depth is).
+    log_s_path : float
+        Log of the current path scale against the stored one.
+    a_now : float
+        Current rotation-mode offset in relative depth (``gamma z_med``).
+    lidar_sigma, path_sigma, a_sigma : float
+        Relative standard deviations; ``a_sigma = inf`` gives the scale-only gauge.
+
+    Returns
+    -------
+    u, v : float
+        Log scale to divide the translations by, and relative depth to remove by
+        the rotation mode.
+    """
+    wl, wp = lidar_sigma ** -2, path_sigma ** -2
+    wa = 0.0 if not np.isfinite(a_sigma) else a_sigma ** -2
+    if wa == 0.0:
+        return (wl * log_s_lidar + wp * log_s_path) / (wl + wp), 0.0
+    A = np.array([[wp + wl, wl], [wl, wa + wl]])
+    rhs = np.array([wp * log_s_path + wl * log_s_lidar, -wa * a_now + wl * log_s_lidar])
+    u, v = np.linalg.solve(A, rhs)
+    return float(u), float(v)
+
+
 def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray,
-              lidar_sigma: float, path_sigma: float) -> float:
-    """Divide every translation by the combined scale; returns the factor ``g``.
+              lidar_sigma: float, path_sigma: float, gamma_mode: bool = False
+              ) -> tuple[float, float]:
+    """The gauge: divide every translation by the combined scale ``g`` and, with
+    ``gamma_mode``, rotate along the inverse-depth mode by ``dgamma``.
 
     The caller divides the photometric share of the depth by the same ``g``
     (images are unchanged: a pinhole camera sees ``(g z, g t)`` exactly as
-    ``(z, t)``; the LiDAR-following pixels stay where the LiDAR term holds them).
+    ``(z, t)``; the LiDAR-following pixels stay where the LiDAR term holds them)
+    and adds ``dgamma`` to its inverse depth.
+
+    Returns
+    -------
+    g : float
+    dgamma : float
+        1/m (0 without ``gamma_mode``).
     """
     s_l = lidar_scale(z, z_lidar, weight)
     s_p = poses.path_scale()
-    g = combined_scale(s_l, s_p, lidar_sigma, path_sigma)
+    ok = np.isfinite(z) & (weight >= 0.5)
+    z_med = float(np.median(z[ok])) if ok.sum() >= 16 else float(np.nanmedian(z))
+    gamma, sigma_gamma = gamma_state(poses) if gamma_mode else (0.0, float("inf"))
+    u, v = split_gauge(float(np.log(s_l)), float(np.log(s_p)), gamma * z_med,
+                       lidar_sigma, path_sigma, sigma_gamma * z_med)
+    g = float(np.exp(u))
     poses.scale_translations(1.0 / g)
-    poses.scale_history.append({"lidar": s_l, "path": s_p, "applied": g})
-    return g
+    # the mode's rotation per unit gamma follows the translations just rescaled
+    dgamma = v / (z_med / g) if gamma_mode else 0.0
+    if dgamma:
+        apply_gamma(poses, dgamma)
+    poses.scale_history.append({"lidar": s_l, "path": s_p, "applied": g,
+                                "gamma_before": gamma, "dgamma": dgamma})
+    return g, dgamma

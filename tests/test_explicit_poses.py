@@ -300,3 +300,30 @@ def test_fast_pose_step_reaches_the_ipopt_optimum(relief_exact):
     assert step > 1e-5  # the data moved the pose
     assert np.linalg.norm(xi_fast[3:] - xi_ref[3:]) < 0.05 * step
     assert np.linalg.norm(xi_fast[:3] - xi_ref[:3]) < 0.05 * np.linalg.norm(xi_ref[:3]) + 1e-7
+
+
+def test_gauge_compare_reads_the_scale_and_the_rotation_mode_back():
+    # compare/scripts/gauge_compare.py's decomposition, on poses moved by a known
+    # path scale and a known rotation along the mode
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "compare" / "scripts" / "gauge_compare.py"
+    spec = importlib.util.spec_from_file_location("gauge_compare", path)
+    assert spec is not None and spec.loader is not None
+    gc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gc)
+    rng = np.random.default_rng(8)
+    T_true = np.stack([np.eye(4)] + [P.apply_correction(np.r_[rng.normal(0, 2e-3, 3),
+                                                              rng.normal(0, 2e-3, 3)], np.eye(4))
+                                     for _ in range(10)])
+    gamma, z_med = 0.03, 0.4
+    T_est = T_true.copy()
+    for i in range(1, len(T_true)):
+        T_est[i] = P.apply_correction(np.r_[gamma * P.inverse_depth_mode(T_true[i]), 0, 0, 0],
+                                      T_true[i])
+        T_est[i][:3, 3] *= 1.02
+    out = gc.mode_offsets(T_est, T_true, z_med)
+    assert out["gamma_z_pct"] == pytest.approx(100 * gamma * z_med, rel=1e-3)
+    assert out["scale_pct"] == pytest.approx(2.0, abs=1e-3)
+    assert out["rotation_rms_off_mode_deg"] < 1e-3 * out["rotation_rms_deg"]

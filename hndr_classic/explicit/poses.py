@@ -38,8 +38,12 @@ depth and every translation by a common factor chosen from the LiDAR
 (from ``z / Z_lidar`` over pixels whose depth the photometry sets,
 :func:`lidar_scale`) and from the stored path (the
 least-squares ratio of refined to stored translations), weighted by the inverse
-variances ``lidar_scale_sigma`` and ``pose_scale_sigma``: "LiDAR fixes the
+variances ``lidar_scale_sigma`` and ``pose_sigma_rel``: "LiDAR fixes the
 scale, photometry the shape", with the stored path as a weak second opinion.
+With ``pose_gauge = "scale_gamma"`` it also moves the rotations along the
+inverse-depth mode (:func:`inverse_depth_mode`), a second move the images barely
+see and the LiDAR sees only summed with the scale; :func:`split_gauge` shares the
+LiDAR's disagreement between the two by their priors.
 """
 
 from __future__ import annotations

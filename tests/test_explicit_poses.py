@@ -186,7 +186,8 @@ def test_split_gauge_is_the_map_of_its_three_terms():
     # no rotation prior information: the scale-only gauge
     u_inf, v_inf = P.split_gauge(0.03, 0.01, 0.0, 0.01, 0.03, float("inf"))
     assert v_inf == 0.0
-    assert np.exp(u_inf) == pytest.approx(P.combined_scale(np.exp(0.03), np.exp(0.01), 0.01, 0.03))
+    # inverse-variance weights 0.9 / 0.1 for sigmas 1 % / 3 %
+    assert u_inf == pytest.approx(0.9 * 0.03 + 0.1 * 0.01, rel=1e-12)
     # a disagreement the rotation mode caused is given back to it: the path is
     # already at its stored scale and the rotations sit 2 % along the mode
     u2, v2 = P.split_gauge(0.02, 0.0, -0.02, 0.01, 0.03, 0.008)

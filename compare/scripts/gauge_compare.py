@@ -67,9 +67,8 @@ def mode_offsets(T_est: np.ndarray, T_true: np.ndarray, z_median: float) -> dict
         modes.append(m)
     gamma = num / den if den > 0 else 0.0
     E, M = np.array(errs), np.array(modes)
-    t_e, t_t = T_est[1:, :3, 3], T_true[1:, :3, 3]
-    scale = float(np.sum(t_e * t_t) / np.sum(t_t * t_t))
-    return {"scale_pct": 100 * (scale - 1), "gamma_z_pct": 100 * gamma * z_median,
+    scale_pct = relative_pose_errors(T_est, T_true)["baseline_scale_pct"]
+    return {"scale_pct": scale_pct, "gamma_z_pct": 100 * gamma * z_median,
             "rotation_rms_deg": float(np.degrees(np.sqrt((E ** 2).sum(1).mean()))),
             "rotation_rms_off_mode_deg":
                 float(np.degrees(np.sqrt(((E - gamma * M) ** 2).sum(1).mean())))}

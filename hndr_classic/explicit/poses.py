@@ -451,9 +451,11 @@ def lidar_scale(z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray,
 
 
 def combined_scale(s_lidar: float, s_path: float, lidar_sigma: float, path_sigma: float) -> float:
-    """Inverse-variance mean of two log-scale estimates (the factor to divide by)."""
-    wl, wp = lidar_sigma ** -2, path_sigma ** -2
-    return float(np.exp((wl * np.log(s_lidar) + wp * np.log(s_path)) / (wl + wp)))
+    """Inverse-variance mean of two log-scale estimates (the factor to divide by):
+    :func:`split_gauge` without the rotation mode."""
+    u, _ = split_gauge(float(np.log(s_lidar)), float(np.log(s_path)), 0.0, lidar_sigma,
+                       path_sigma, float("inf"))
+    return float(np.exp(u))
 
 
 def inverse_depth_mode(T_qry_from_ref: np.ndarray) -> np.ndarray:
@@ -544,7 +546,7 @@ def split_gauge(log_s_lidar: float, log_s_path: float, a_now: float, lidar_sigma
     """
     wl, wp = lidar_sigma ** -2, path_sigma ** -2
     wa = 0.0 if not np.isfinite(a_sigma) else a_sigma ** -2
-    if wa == 0.0:
+    if wa == 0.0:  # the scale-only gauge: an inverse-variance mean of the two logs
         return (wl * log_s_lidar + wp * log_s_path) / (wl + wp), 0.0
     A = np.array([[wp + wl, wl], [wl, wa + wl]])
     rhs = np.array([wp * log_s_path + wl * log_s_lidar, -wa * a_now + wl * log_s_lidar])

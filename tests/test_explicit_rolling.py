@@ -256,3 +256,45 @@ def test_global_shutter_bundle_drops_the_rolling_model(relief_rs, tmp_path):
     r_on = refine_classic(gs, RefineRequest(progress=False, overrides={
         "rolling_shutter": True, "rolling_shutter_min_readout_ms": 0.0}))
     assert "rolling_shutter_kept" not in r_on.extras and "readout_ms" in r_on.extras
+
+
+def _composed_maps(fg: RollingFrameGeometry, shape):
+    """The module docstring's composition, evaluated step by step per pixel in
+    float64: ``p_0 = z (d - tau_r w_r x d) - tau_r v_r``, ``p_q = R p_0 + t``,
+    ``p_ql = p_q + tau_q (w_q x p_q + v_q)``, ``h = K_q p_ql = z a + k``, with
+    ``tau_q`` the line time where the pixel lands at the depth hint (one
+    fixed-point step from ``tau_r``)."""
+    H, W = shape
+    px = pixel_grid(shape).reshape(-1, 2).astype(np.float64)
+    d = np.c_[px, np.ones(len(px))] @ np.linalg.inv(fg.K_ref).T
+    sh = fg.shutter
+    s = np.array([sh.shape[1] / W, sh.shape[0] / H])
+    tau_r = sh.offset((px + 0.5) * s - 0.5)
+    R, t = fg.T[:3, :3], fg.T[:3, 3]
+    wr, vr, wq, vq = fg.nu_ref[:3], fg.nu_ref[3:], fg.nu_qry[:3], fg.nu_qry[3:]
+
+    def maps(tau_q):
+        a = (d - tau_r[:, None] * np.cross(wr, d)) @ R.T
+        k = t[None] - tau_r[:, None] * (R @ vr)[None]
+        a = a + tau_q[:, None] * np.cross(wq, a)
+        k = k + tau_q[:, None] * (np.cross(wq, k) + vq[None])
+        return a @ fg.K_qry.T, k @ fg.K_qry.T
+
+    z = fg.depth_hint.reshape(-1).astype(np.float64)
+    a, k = maps(tau_r)
+    h = z[:, None] * a + k
+    tau_q = sh.offset((h[:, :2] / h[:, 2:] + 0.5) * s - 0.5)
+    a, k = maps(tau_q)
+    return [x.reshape(shape) for x in (*a.T, *k.T)]
+
+
+@pytest.mark.parametrize("axis,line", [("u_desc", "middle"), ("u_asc", "first"),
+                                       ("v_asc", "middle"), ("v_desc", "first")])
+def test_rolling_maps_equal_the_composition(axis, line):
+    """The factored maps (per-line affine planes) against the per-pixel composition."""
+    fg, T, nu_r, nu_q, z, K = _setup(4, readout=0.03, axis=axis)
+    fg.shutter = RollingShutter(0.03, FULL, axis, line)
+    ref = _composed_maps(fg, SHAPE)
+    for got, want in zip(fg.rays(SHAPE), ref):
+        assert got.dtype == np.float32 and got.shape == SHAPE
+        np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-5 * np.abs(want).max())

@@ -45,7 +45,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hndr_classic.explicit.model import FrameGeometry, LevelProblem, robust_rho, robust_weight
-from hndr_classic.geometry.rolling_shutter import RollingShutter, path_velocities
+from hndr_classic.geometry.pose import skew
+from hndr_classic.geometry.rolling_shutter import POSE_LINES, RollingShutter, path_velocities
 
 
 # ------------------------------------------------------------------- geometry
@@ -89,53 +90,91 @@ class RollingFrameGeometry(FrameGeometry):
         px = np.stack([(uq + 0.5) * (Wf / W) - 0.5, (vq + 0.5) * (Hf / H) - 0.5], -1)
         return self.shutter.offset(px)
 
+    def _line_terms(self):
+        """The warp's coefficients as polynomials in the two line times.
+
+        With ``x~ = (u, v, 1)``, ``W_r = [w_r]_x`` and ``W_q = [w_q]_x``, the
+        module docstring's composition is, exactly (no term dropped)::
+
+            a = K_q (I + tau_q W_q) R (I - tau_r W_r) K_r^-1 x~
+              = (M1 + tau_r M2 + tau_q (M3 + tau_r M4)) x~
+            k = K_q ((t - tau_r R v_r) + tau_q (W_q (t - tau_r R v_r) + v_q))
+              = k1 + tau_r k2 + tau_q (k3 + tau_r k4)
+
+        Returns ``(M1, M2, M3, M4)`` (3, 3) and ``(k1, k2, k3, k4)`` (3,), float64.
+        """
+        Kr_inv = np.linalg.inv(np.asarray(self.K_ref, np.float64))
+        Kq = np.asarray(self.K_qry, np.float64)
+        R, t = np.asarray(self.T, np.float64)[:3, :3], np.asarray(self.T, np.float64)[:3, 3]
+        Wr, Wq = skew(self.nu_ref[:3]), skew(self.nu_qry[:3])
+        vr, vq = np.asarray(self.nu_ref[3:], np.float64), np.asarray(self.nu_qry[3:], np.float64)
+        M = (Kq @ R @ Kr_inv, -Kq @ R @ Wr @ Kr_inv, Kq @ Wq @ R @ Kr_inv,
+             -Kq @ Wq @ R @ Wr @ Kr_inv)
+        k = (Kq @ t, -Kq @ R @ vr, Kq @ (Wq @ t + vq), -Kq @ Wq @ R @ vr)
+        return M, k
+
     def rays(self, shape):
-        """``(a0, a1, a2, k0, k1, k2)``: six (H, W) float32 maps (module docstring)."""
+        """``(a0, a1, a2, k0, k1, k2)``: six (H, W) float32 maps (module docstring).
+
+        The reference line time is constant along a line (a column for a ``u``
+        readout axis, a row for ``v``), so every coefficient of
+        :meth:`_line_terms` with ``tau_r`` folded in is a per-line affine function
+        of the other pixel coordinate: each map costs two broadcast operations,
+        plus one for the query line time ``tau_q`` (per pixel, where the pixel
+        lands at the depth hint, one fixed-point step from ``tau_r``).
+        """
+        assert self.shutter is not None
         H, W = shape
         f32 = np.float32
-        Kr_inv = np.linalg.inv(np.asarray(self.K_ref, np.float64))
-        u = np.arange(W, dtype=np.float64)[None, :]
-        v = np.arange(H, dtype=np.float64)[:, None]
-        d = [(Kr_inv[r, 0] * u + Kr_inv[r, 1] * v + Kr_inv[r, 2]).astype(f32) for r in range(3)]
-        tr = np.ascontiguousarray(self._tau(shape), f32)
-        wr, vr = self.nu_ref[:3], self.nu_ref[3:]
-        # d' = d - tau_r (w_r x d)
-        dp = [d[0] - tr * (f32(wr[1]) * d[2] - f32(wr[2]) * d[1]),
-              d[1] - tr * (f32(wr[2]) * d[0] - f32(wr[0]) * d[2]),
-              d[2] - tr * (f32(wr[0]) * d[1] - f32(wr[1]) * d[0])]
-        R, t = self.T[:3, :3], self.T[:3, 3]
-        Rd = [sum(f32(R[r, c]) * dp[c] for c in range(3)) for r in range(3)]
-        Rv = R @ vr
-        # R c' + t with c' = -tau_r v_r
-        Rc = [f32(t[r]) - tr * f32(Rv[r]) for r in range(3)]
-        wq, vq = self.nu_qry[:3], self.nu_qry[3:]
-        Kq = np.asarray(self.K_qry, np.float64)
+        M, kv = self._line_terms()
+        tu, tv = self.line_times(shape)
+        along_u = self.shutter.axis[0] == "u"
+        tr = tu if along_u else tv                       # (L,) one per line
+        u = np.arange(W, dtype=np.float64)
+        v = np.arange(H, dtype=np.float64)
 
-        def cross_w(x):
-            return [f32(wq[1]) * x[2] - f32(wq[2]) * x[1], f32(wq[2]) * x[0] - f32(wq[0]) * x[2],
-                    f32(wq[0]) * x[1] - f32(wq[1]) * x[0]]
+        def plane(Mx):
+            """(H, W) float32 of ``Mx(line) . x~`` for a (L, 3) per-line row."""
+            if along_u:   # lines are columns: ``(c0 u + c2)[col] + v[row] c1[col]``
+                return (Mx[:, 0] * u + Mx[:, 2]).astype(f32)[None, :] + \
+                    v.astype(f32)[:, None] * Mx[:, 1].astype(f32)[None, :]
+            return (Mx[:, 1] * v + Mx[:, 2]).astype(f32)[:, None] + \
+                u.astype(f32)[None, :] * Mx[:, 0].astype(f32)[:, None]
 
-        wRd, wRc = cross_w(Rd), cross_w(Rc)
+        def line(x):      # a per-line vector as an (H, W)-broadcastable array
+            return x.astype(f32)[None, :] if along_u else x.astype(f32)[:, None]
 
-        def maps(tq):
-            A = [Rd[r] + tq * wRd[r] for r in range(3)]
-            B = [Rc[r] + tq * (wRc[r] + f32(vq[r])) for r in range(3)]
-            a = [sum(f32(Kq[r, c]) * A[c] for c in range(r, 3)) for r in range(3)]
-            k = [sum(f32(Kq[r, c]) * B[c] for c in range(r, 3)) for r in range(3)]
-            return a, k
-
-        # the query line: where the pixel lands at the depth hint (one fixed-point step
-        # from the reference pixel's own line time)
-        a, k = maps(tr)
+        trc = tr[:, None]
+        X = [plane(M[0][r] + trc * M[1][r]) for r in range(3)]     # tau_q = 0 part
+        Y = [plane(M[2][r] + trc * M[3][r]) for r in range(3)]     # d/d tau_q
+        Xk = [line(kv[0][r] + tr * kv[1][r]) for r in range(3)]
+        Yk = [line(kv[2][r] + tr * kv[3][r]) for r in range(3)]
+        # the query line: where the pixel lands at the depth hint with tau_q = tau_r
         z = (self.depth_hint if self.depth_hint is not None
              else np.full((H, W), 0.5)).astype(f32)
-        h2 = z * a[2] + k[2]
+        t0 = line(tr)
+        c = 0 if along_u else 1       # the homogeneous coordinate along the readout
+        h_line = z * (X[c] + t0 * Y[c]) + Xk[c] + t0 * Yk[c]
+        h2 = z * (X[2] + t0 * Y[2]) + Xk[2] + t0 * Yk[2]
         ok = h2 > 1e-9
-        inv = 1.0 / np.where(ok, h2, f32(1.0))
-        tq = np.where(ok, self._tau(shape, (z * a[0] + k[0]) * inv, (z * a[1] + k[1]) * inv),
-                      tr).astype(f32)
-        a, k = maps(tq)
+        q = h_line / np.where(ok, h2, f32(1.0))
+        tq = np.where(ok, self._query_tau(shape, q), t0).astype(f32)
+        a = [X[r] + tq * Y[r] for r in range(3)]
+        k = [Xk[r] + tq * Yk[r] for r in range(3)]
         return tuple(np.ascontiguousarray(x, f32) for x in (*a, *k))
+
+    def _query_tau(self, shape, q: np.ndarray) -> np.ndarray:
+        """Line time of query pixels from their coordinate ``q`` along the readout
+        axis on the level grid (:meth:`RollingShutter.offset` without the stack)."""
+        assert self.shutter is not None
+        sh = self.shutter
+        H, W = shape
+        Hf, Wf = sh.shape
+        n, nf = (W, Wf) if sh.axis[0] == "u" else (H, Hf)
+        full = (q + np.float32(0.5)) * np.float32(nf / n) - np.float32(0.5)
+        lines = (np.float32(nf - 1) - full) if sh.axis.endswith("desc") else full
+        return (lines * np.float32(1.0 / sh.num_lines) -
+                np.float32(POSE_LINES[sh.pose_line])) * np.float32(sh.readout_s)
 
 
 @dataclass

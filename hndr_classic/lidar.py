@@ -267,27 +267,31 @@ def refine_zavg(bundle: Bundle, request: RefineRequest | None = None) -> DepthRe
     return DepthResult(depth, conf, "zavg", runtime, config={"frames_used": n})
 
 
-def edge_blur_sigma_px(depth_lowres: np.ndarray, min_step_m: float = 0.05,
+def edge_blur_sigma_px(depth_lowres: np.ndarray, min_step_rel: float = 0.1,
                        window_px: int = 21, quantile: float = 10.0) -> float | None:
     """Blur of the phone depth's depth edges, measured from the depth itself.
 
     A step of height ``h`` blurred by a Gaussian of standard deviation ``sigma`` has
     its steepest slope ``h / (sigma sqrt(2 pi))`` at the edge, so at every pixel
     where the gradient magnitude ``g`` is a local maximum and the depth spans
-    ``h > min_step_m`` within ``window_px``, ``sigma_x = h / (sqrt(2 pi) g)``. Tilted
-    or curved surfaces and nearby edges only inflate ``sigma_x`` (a slope is
-    shallower than a blurred step of the same span), so the sensor's blur is a low
-    quantile of the estimates, not their median (measured on our tabletop and
-    motorcycle scenes, 3 px blur: median 12 / 7.5 px, 10th percentile 3.2 / 3.0 px
-    with 5 cm steps). Solvers use it to size searches around depth edges from the
-    data rather than from a sensor's (or our synthetic generator's) nominal blur.
+    ``h > min_step_rel z_max`` within ``window_px`` (``z_max`` the window's
+    farthest depth), ``sigma_x = h / (sqrt(2 pi) g)``. Tilted or curved surfaces
+    and nearby edges only inflate ``sigma_x`` (a slope is shallower than a blurred
+    step of the same span), so the sensor's blur is a low quantile of the
+    estimates, not their median (measured on our tabletop and motorcycle scenes,
+    3 px blur: median 36 / 12 px, 10th percentile 3.2 / 3.0 px; with the earlier
+    metric 5 cm steps the median was 12 / 7.5 px and the 10th percentile the
+    same). Solvers use it to size searches around depth edges from the data rather
+    than from a sensor's (or our synthetic generator's) nominal blur.
 
     Parameters
     ----------
     depth_lowres : (h, w) array
         Phone depth on its own grid (e.g. :func:`z_avg_lowres`), metres.
-    min_step_m : float
-        Smallest depth step that counts as an edge.
+    min_step_rel : float
+        Smallest depth step that counts as an edge, as a fraction of the window's
+        farthest depth (relative, so that a scene and the same scene at twice the
+        scale give the same blur; 0.1 is the previous 5 cm at 0.5 m).
     window_px : int
         Odd window (depth pixels) in which the step height is measured; wider than
         the blur (a 21 px window sees 98 % of a step blurred by 3 px).
@@ -309,12 +313,12 @@ def edge_blur_sigma_px(depth_lowres: np.ndarray, min_step_m: float = 0.05,
     if not finite.any():
         return None
     d = np.where(finite, d, np.nanmedian(d))
-    h = (ndimage.maximum_filter(d, window_px, mode="nearest")
-         - ndimage.minimum_filter(d, window_px, mode="nearest"))
+    z_far = ndimage.maximum_filter(d, window_px, mode="nearest")
+    h = z_far - ndimage.minimum_filter(d, window_px, mode="nearest")
     gy, gx = np.gradient(d)
     g = np.hypot(gx, gy)
     peak = g >= ndimage.maximum_filter(g, 3, mode="nearest")
-    sel = peak & (h > min_step_m) & (g > 0) & finite
+    sel = peak & (h > min_step_rel * z_far) & (g > 0) & finite
     if sel.sum() < 20:
         return None
     return float(np.percentile(h[sel] / (np.sqrt(2.0 * np.pi) * g[sel]), quantile))

@@ -266,6 +266,36 @@ def tabletop(tmp_path_factory):
                                                  seed=1), path))
 
 
+def _sweep_problem(b, cfg, k: float = 1.0):
+    """The sweep's level problem as refine_classic builds it, with the scene scaled by
+    ``k`` (phone depth and baselines times ``k``: the same images)."""
+    from hndr_classic.explicit.api import search_radius_px
+    from hndr_classic.lidar import upsample_depth, z_avg_lowres
+
+    H, W = b.image_shape
+    zlow = k * z_avg_lowres(b)[0]
+    zl = upsample_depth(zlow, (H, W)).astype(np.float64)
+    # the window from the phone depth's own edge blur, as refine_classic sizes it
+    radius = search_radius_px(cfg, zlow, W)
+    # the search frames of refine_classic: the largest baselines
+    base = b.baselines_m()
+    qs = sorted(range(1, b.num_frames), key=lambda i: -base[i])[: cfg.search_frames]
+
+    def pose(i):
+        T = b.T_qry_from_ref(i).copy()
+        T[:3, 3] *= k
+        return T
+
+    fgs = [FrameGeometry.from_pose(i, b.K[0], pose(i), b.K[i]) for i in qs]
+    imgs = {i: grey(b.image(i)) for i in [0] + qs}
+    mask = np.zeros((H, W), bool)
+    mask[1:-1, 1:-1] = True
+    p = LevelProblem(imgs[0], zl, fgs, imgs.__getitem__, patch_size=cfg.search_patch_size,
+                     area=(1440 / W) ** 2, photo_mask=mask, exact_sampling=False)
+    p.calibrate_scale(zl)
+    return p, zl, fgs, radius
+
+
 def test_plane_sweep_recovers_depth_edges(tabletop):
     """The per-pixel sweep between the local LiDAR min/max fixes much of the blur of
     Z_avg at object silhouettes and leaves pixels away from depth edges alone
@@ -274,29 +304,13 @@ def test_plane_sweep_recovers_depth_edges(tabletop):
 
     from hndr_classic.explicit.config import ClassicConfig
     from hndr_classic.explicit.solver import plane_sweep
-    from hndr_classic.lidar import upsample_depth, z_avg_lowres
 
     b, cfg = tabletop, ClassicConfig()
-    H, W = b.image_shape
-    zlow = z_avg_lowres(b)[0]
-    zl = upsample_depth(zlow, (H, W)).astype(np.float64)
-    # the window from the phone depth's own edge blur, as refine_classic sizes it
-    from hndr_classic.explicit.api import search_radius_px
-
-    radius = search_radius_px(cfg, zlow, W)
-    # the search frames of refine_classic: the largest baselines
-    base = b.baselines_m()
-    qs = sorted(range(1, b.num_frames), key=lambda i: -base[i])[: cfg.search_frames]
-    fgs = [FrameGeometry.from_pose(i, b.K[0], b.T_qry_from_ref(i), b.K[i]) for i in qs]
-    imgs = {i: grey(b.image(i)) for i in [0] + qs}
-    mask = np.zeros((H, W), bool)
-    mask[1:-1, 1:-1] = True
-    p = LevelProblem(imgs[0], zl, fgs, imgs.__getitem__, patch_size=cfg.search_patch_size,
-                     area=(1440 / W) ** 2, photo_mask=mask, exact_sampling=False)
-    p.calibrate_scale(zl)
+    p, zl, fgs, radius = _sweep_problem(b, cfg)
     z, acc = plane_sweep(p, zl, fgs, cfg.search_candidates, radius,
                          cfg.search_margin_m, cfg.search_shift_px, cfg.search_accept,
-                         cfg.search_min_range_m, cfg.alpha)
+                         cfg.search_min_range_m, cfg.alpha,
+                         min_range_rel=cfg.search_min_range_rel)
     gt = b.gt_depth.astype(np.float64)
     m = evaluation_mask(gt)
     edge = np.hypot(*np.gradient(np.nan_to_num(gt, nan=2.0))) > 0.01
@@ -311,4 +325,58 @@ def test_plane_sweep_recovers_depth_edges(tabletop):
     r = max(1, int(round(radius)))
     span = (ndimage.maximum_filter(zl, 2 * r + 1, mode="nearest")
             - ndimage.minimum_filter(zl, 2 * r + 1, mode="nearest"))
-    assert (span[acc] > cfg.search_min_range_m).all()
+    zmin = ndimage.minimum_filter(zl, 2 * r + 1, mode="nearest")
+    assert (span[acc] > cfg.search_min_range_rel * zmin[acc]).all()
+
+
+def test_plane_sweep_is_scale_equivariant(tabletop):
+    """The same images with depths and baselines three times larger: the sweep must
+    accept the same pixels and return three times the depth (the metric LiDAR
+    weight and margin set to zero, the only terms that are not scale-free). A
+    metric edge test (the earlier 2 cm) fails this."""
+    from hndr_classic.explicit.config import ClassicConfig
+    from hndr_classic.explicit.solver import plane_sweep
+
+    cfg = ClassicConfig()
+    out = []
+    for k in (1.0, 3.0):
+        p, zl, fgs, radius = _sweep_problem(tabletop, cfg, k)
+        out.append(plane_sweep(p, zl, fgs, cfg.search_candidates, radius, 0.0,
+                               cfg.search_shift_px, cfg.search_accept,
+                               cfg.search_min_range_m, 0.0,
+                               min_range_rel=cfg.search_min_range_rel))
+    (z1, acc1), (z3, acc3) = out
+    assert acc1.mean() > 0.02
+    assert (acc1 != acc3).mean() < 1e-3
+    same = acc1 & acc3
+    # float32 warps and costs: equal to 1e-3 (0.3 % of the pixels differ at all)
+    np.testing.assert_allclose(z3[same], 3.0 * z1[same], rtol=1e-3)
+
+
+def test_scale_check_scales_the_scene_and_not_the_images(tabletop, tmp_path):
+    """compare/scripts/scale_check.py's transform: depths and translations times k,
+    rotations and every warp unchanged."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "compare" / "scripts" / "scale_check.py"
+    spec = importlib.util.spec_from_file_location("scale_check", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    b = load_bundle(tabletop.path)
+    T0, d0, g0 = b.T_cam_from_world.copy(), b.depths.copy(), b.gt_depth.copy()
+    mod.scale_bundle(b, 3.0)
+    np.testing.assert_allclose(b.T_cam_from_world[:, :3, :3], T0[:, :3, :3])
+    np.testing.assert_allclose(b.T_cam_from_world[:, :3, 3], 3.0 * T0[:, :3, 3])
+    np.testing.assert_allclose(b.depths, 3.0 * d0, rtol=1e-6)
+    np.testing.assert_allclose(b.gt_depth, 3.0 * g0, rtol=1e-6)
+    z = np.nan_to_num(g0, nan=0.5).astype(np.float32)
+    i = 5
+    u1, v1, *_ = FrameGeometry.from_pose(i, tabletop.K[0], tabletop.T_qry_from_ref(i),
+                                         tabletop.K[i]).warp(z)
+    u3, v3, *_ = FrameGeometry.from_pose(i, b.K[0], b.T_qry_from_ref(i), b.K[i]).warp(3 * z)
+    np.testing.assert_allclose(u3, u1, atol=1e-3)
+    np.testing.assert_allclose(v3, v1, atol=1e-3)
+    with pytest.raises(SystemExit, match="--scales"):
+        mod.main([str(tabletop.path), "--scales", "1,-3"])

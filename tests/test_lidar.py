@@ -174,3 +174,7 @@ def test_edge_blur_is_measured_from_the_depth():
     slope = 0.002 * np.minimum(np.arange(256), 100)[None, :]  # continuous, no step
     mixed = ndimage.gaussian_filter(d, 3.0) + slope
     assert edge_blur_sigma_px(mixed) == pytest.approx(3.0, rel=0.2)
+    # the same scene at another scale (depths times k) has the same blur
+    for k in (0.2, 3.0):  # a metric 5 cm threshold loses the 4 cm steps at 0.2
+        assert edge_blur_sigma_px(k * ndimage.gaussian_filter(d, 3.0)) == pytest.approx(
+            edge_blur_sigma_px(ndimage.gaussian_filter(d, 3.0)), rel=1e-6)

@@ -131,9 +131,16 @@ class ClassicConfig:
         windows"); 0 or 1 = off. Measured at 480x360 (mean GT error):
         tabletop 9.36 / 9.38 mm and motorcycle 6.33 / 5.93 mm with 5 / 3, the
         textureless-region excess over Z_avg +0.22 / -0.22 mm on tabletop.
+    search_min_range_rel : float
+        Only pixels whose LiDAR window spans more than this fraction of its nearest
+        depth (a depth edge nearby) may take a search hypothesis. Relative, so
+        that the choice does not depend on the scene's scale (images are
+        unchanged when depths and baselines scale together); 5 % is the previous
+        metric default (2 cm) at the 0.4 m median depth of the scenes it was
+        chosen on.
     search_min_range_m : float
-        Only pixels whose LiDAR window spans more than this (a depth edge nearby)
-        may take a search hypothesis.
+        An additional metric floor on the same span (0: none, the default; it was
+        the only test, at 2 cm, before ``search_min_range_rel``).
     max_frames_per_pass : int or None
         Cap on query frames in each Gauss-Newton pass (``None`` = all).
     fine_max_frames : int or None
@@ -304,7 +311,8 @@ class ClassicConfig:
     search_alpha: float | None = 0.0
     search_patch_size: int = 7
     search_shift_px: int = 3
-    search_min_range_m: float = 0.02
+    search_min_range_rel: float = 0.05
+    search_min_range_m: float = 0.0
     max_frames_per_pass: int | None = None
     fine_max_frames: int | None = 30
     fine_level_pixels: int = 500_000
@@ -362,7 +370,7 @@ _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "readout_sigma_ms", "velocity_sigma_deg_s", "velocity_sigma_mm_s"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
-           "search_min_range_m", "pose_blur_px", "uncertainty_lidar_scale_sigma",
+           "search_min_range_m", "search_min_range_rel", "pose_blur_px", "uncertainty_lidar_scale_sigma",
            "readout_ms", "rolling_shutter_min_readout_ms"}
 _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_maxiter": 1,
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
@@ -381,7 +389,7 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "search_max_width": 100_000, "search_candidates": 1024,
         "search_window_px": 10_000.0, "search_margin_m": 10.0, "search_frames": 10_000,
         "search_accept": 1e6, "search_alpha": 1e6, "search_shift_px": 64,
-        "search_min_range_m": 100.0, "max_frames_per_pass": 100_000,
+        "search_min_range_m": 100.0, "search_min_range_rel": 10.0, "max_frames_per_pass": 100_000,
         "fine_max_frames": 100_000, "fine_level_pixels": 1_000_000_000, "border_px": 10_000,
         "exact_sampling_max_pixels": 1_000_000_000, "depth_min_m": 100.0,
         "pose_sigma_rot_deg": 10.0, "pose_sigma_abs_mm": 100.0, "pose_sigma_rel": 1.0,

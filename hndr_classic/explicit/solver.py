@@ -308,7 +308,7 @@ def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterat
 def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: int,
                 radius_px: float, margin_m: float, shift_px: int, accept: float,
                 min_range_m: float, alpha: float, lo=None, hi=None, progress=None,
-                stats: dict | None = None):
+                stats: dict | None = None, min_range_rel: float = 0.0):
     """Per-pixel plane sweep between the local minimum and maximum of the LiDAR depth.
 
     Near a depth edge the blurred phone depth ``Z_l`` mixes foreground and
@@ -329,9 +329,15 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     A pixel takes the winning hypothesis (refined by a parabola through its
     neighbours) only where
 
-    * ``Z_l`` varies by more than ``min_range_m`` in its window (a depth edge is
-      near: elsewhere ``Z_l`` is within the continuous refinement's reach and a
-      discrete winner on weak texture is more likely noise than signal), and
+    * ``Z_l`` varies in its window by more than ``min_range_rel`` of the window's
+      nearest depth (``z_max - z_min > min_range_rel z_min``) and by more than
+      ``min_range_m`` metres: a depth edge is near. Elsewhere ``Z_l`` is within
+      the continuous refinement's reach and a discrete winner on weak texture is
+      more likely noise than signal. The relative test does not depend on the
+      scene's scale, which the images cannot see (a metric range alone let a
+      relief at three times the distance, with three times the baselines and
+      identical images, run the sweep on 45 % of its pixels: GT MAE 43.8 mm
+      instead of 3.3 mm, ``docs/explicit-solver.md``), and
     * the winner's cost is lower than that of ``Z_l`` itself by more than
       ``accept * s^2`` (texture-dependent: on flat texture all hypotheses cost the
       same and ``Z_l`` is kept).
@@ -407,7 +413,8 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     off = np.where(interior, np.clip(off, -0.5, 0.5), 0.0)
     step = (hi - lo) / (n - 1)
     z_best = lo + (np.where(interior, kk, k) + off) * step
-    accepted = ((base_cost - best) > accept * s2) & ((zmax - zmin) > min_range_m)
+    edge = ((zmax - zmin) > min_range_m) & ((zmax - zmin) > min_range_rel * zmin)
+    accepted = ((base_cost - best) > accept * s2) & edge
     z = np.where(accepted, z_best, z_lidar)
     if stats is not None:
         from hndr_classic.explicit.uncertainty import hypothesis_moments
@@ -416,6 +423,6 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
         # cost differences below the acceptance margin are what the sweep itself
         # treats as indistinguishable: that margin is the posterior's temperature
         m1, m2 = hypothesis_moments(cs, hyp[:n], max(accept * s2, 1e-12))
-        stats.update(m1=m1, m2=m2, active=(zmax - zmin) > min_range_m,
+        stats.update(m1=m1, m2=m2, active=edge,
                      seconds=time.perf_counter() - t_stats)
     return z, accepted

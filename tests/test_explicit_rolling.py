@@ -232,9 +232,10 @@ def test_refine_classic_with_the_rolling_model(relief_rs):
 
 
 def test_global_shutter_bundle_drops_the_rolling_model(relief_rs, tmp_path):
-    """The same scene rendered with a global shutter: the coarse levels' readout
-    estimate falls below ``rolling_shutter_min_readout_ms`` and the pose level and
-    finer run without the per-line warps; the rolling-shutter render keeps them."""
+    """The same scene rendered with a global shutter: the readout estimate (the
+    larger of the coarse levels' and the one after the first pose round) falls below
+    ``rolling_shutter_min_readout_ms`` and the rest runs without the per-line warps;
+    the rolling-shutter render keeps them."""
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import refine_classic
     from hndr_classic.result import RefineRequest
@@ -256,6 +257,32 @@ def test_global_shutter_bundle_drops_the_rolling_model(relief_rs, tmp_path):
     r_on = refine_classic(gs, RefineRequest(progress=False, overrides={
         "rolling_shutter": True, "rolling_shutter_min_readout_ms": 0.0}))
     assert "rolling_shutter_kept" not in r_on.extras and "readout_ms" in r_on.extras
+
+
+@pytest.mark.parametrize("coarse_ms,after_ms,kept", [
+    (10.4, 6.6, True),    # a 15 ms motorcycle at 480x360: both low-biased, either passes
+    (7.3, 11.3, True),    # a 15 ms tabletop at full resolution
+    (3.8, 3.95, False),   # a global-shutter relief at full resolution
+    (None, 6.0, True),    # decided before the pose level: the estimate alone
+    (None, 3.0, False),
+])
+def test_rolling_shutter_decision_takes_the_larger_estimate(coarse_ms, after_ms, kept):
+    """After the first pose round the switch compares the larger of the coarse
+    levels' estimate and the current one with ``rolling_shutter_min_readout_ms``."""
+    from types import SimpleNamespace
+
+    from hndr_classic.explicit.api import _rolling_shutter_decision
+    from hndr_classic.explicit.config import ClassicConfig
+
+    timings = {} if coarse_ms is None else {"rolling_shutter_readout_ms_coarse": coarse_ms}
+    state = SimpleNamespace(readout_s=after_ms * 1e-3)
+    run = SimpleNamespace(cfg=ClassicConfig(), poses=SimpleNamespace(rolling=state),
+                          timings=timings, rolling_kept=None)
+    _rolling_shutter_decision(run, estimated=True)
+    assert run.rolling_kept is kept
+    assert (run.poses.rolling is state) is kept
+    assert run.timings["rolling_shutter_readout_ms_at_decision"] == pytest.approx(
+        max(after_ms, coarse_ms or 0.0))
 
 
 def _composed_maps(fg: RollingFrameGeometry, shape):

@@ -568,7 +568,9 @@ def _reseed(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Lev
 def _rolling_shutter_decision(run: _Run, estimated: bool) -> None:
     """Keep the rolling-shutter model for the pose level and finer, or drop it.
 
-    Called once the coarser levels have estimated the readout time: an estimate
+    Called once the readout time has been estimated: after the pose level's first
+    pose round (``rolling_shutter_decision = "after_pose_round"``, velocities from
+    refined poses), else before the pose level, from the coarser levels. An estimate
     below ``rolling_shutter_min_readout_ms`` (half the lower end of phone sensors'
     10-30 ms) says the bundle is global-shutter, or moves too little during a readout
     for the lines' poses to differ, and the per-line warps (1.6-2x the solve time)
@@ -583,6 +585,12 @@ def _rolling_shutter_decision(run: _Run, estimated: bool) -> None:
     if state is None or not cfg.estimate_readout or cfg.rolling_shutter_min_readout_ms <= 0:
         return
     readout_ms = state.readout_s * 1e3 if estimated else float("nan")
+    # after a pose round, the larger of it and the coarse levels' estimate: each is
+    # biased low by its own confound (the stored path's velocity noise before the
+    # round, pose corrections that absorb part of the line distortion after it:
+    # a 15 ms motorcycle read 10.4 ms before and 6.6 ms after), and nothing biases a
+    # global-shutter bundle's estimate up (0.0-3.8 ms either way on our renders)
+    readout_ms = max(readout_ms, run.timings.get("rolling_shutter_readout_ms_coarse", 0.0))
     run.timings["rolling_shutter_readout_ms_at_decision"] = readout_ms
     run.rolling_kept = bool(estimated and readout_ms >= cfg.rolling_shutter_min_readout_ms)
     if not run.rolling_kept:
@@ -599,8 +607,13 @@ def _level_loop(run: _Run):
         # coarser one before this level builds its own (at full resolution the
         # 960x720 problem was kept alive through the 1920x1440 solve)
         run.last_level = None
+        defer = (lv == _pose_level(plan.shapes, cfg) and step > 0 and run.pose_level(lv)
+                 and cfg.rolling_shutter_decision == "after_pose_round")
         if lv == _pose_level(plan.shapes, cfg):
-            _rolling_shutter_decision(run, estimated=step > 0)
+            if defer and run.poses.rolling is not None:
+                run.timings["rolling_shutter_readout_ms_coarse"] = run.poses.rolling.readout_s * 1e3
+            else:
+                _rolling_shutter_decision(run, estimated=step > 0)
         z_lidar = run.z_lidar(lv)
         problem = run.problem(lv, z_lidar)
         wts = _level_weights(cfg, problem)
@@ -624,8 +637,12 @@ def _level_loop(run: _Run):
             # the depth under the stored poses shows their path scale against the
             # LiDAR; then alternate per-frame poses, depth, and the gauge
             state = _gauge(run, problem, lv, state)
-            for _ in range(cfg.pose_rounds):
+            for round_ in range(cfg.pose_rounds):
                 _pose_round(run, problem, lv, state.depth().astype(np.float32), idx)
+                if defer and round_ == 0:
+                    _rolling_shutter_decision(run, estimated=True)
+                    problem.frames = run.poses.geometries(plan.qry, lv)
+                    problem._rays.clear()
                 state, d, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
                                             level=lv, frames=[problem.frames[k] for k in idx],
                                             bar=run.bar, log=log)

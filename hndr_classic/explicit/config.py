@@ -275,6 +275,14 @@ class ClassicConfig:
         with a global shutter (the bundle shows no rolling shutter; the per-line
         warps would cost 1.6-2x the time for nothing). 5 ms is half the lower end
         of phone sensors' 10-30 ms; 0 keeps the model on throughout.
+    rolling_shutter_decision : str
+        When that test is made: ``"after_pose_round"`` after the pose level's first
+        pose round, where the velocities come from refined poses (a readout
+        estimated from the stored path's velocities is biased low by their noise:
+        at full resolution 15 ms renders read 5.9-7.3 ms after the one coarse
+        level, close to the 5 ms switch); ``"coarse"``: before the pose level.
+        Without pose refinement, or without a level coarser than the pose level,
+        it is made before the pose level.
     """
 
     patch_size: int = 11
@@ -349,6 +357,7 @@ class ClassicConfig:
     readout_axis: str = "u_desc"
     pose_line: str = "middle"
     rolling_shutter_min_readout_ms: float = 5.0
+    rolling_shutter_decision: str = "after_pose_round"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -363,6 +372,7 @@ _CHOICES = {
     "pose_line": ("middle", "first"),
     "velocity_source": ("refined", "stored"),
     "pose_gauge": ("scale", "scale_gamma"),
+    "rolling_shutter_decision": ("after_pose_round", "coarse"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",

@@ -207,3 +207,29 @@ def test_uncertainty_config_bounds(bad, tmp_path):
     p.write_text(json.dumps(bad))
     with pytest.raises(ConfigError, match=next(iter(bad))):
         load_config(p)
+
+
+def test_mode_shape_variance_is_the_gauge_move_with_the_level_pinned():
+    """Draws of the inverse-depth / rotation mode ``v`` with the depth level pinned
+    (``u = -v``), applied as the gauge applies them to the photometric share of
+    the depth (divide by ``exp(u)``, then add ``v / z_ref`` to the inverse depth):
+    their spread is :func:`mode_shape_variance` (first order), zero at ``z_ref``."""
+    from hndr_classic.explicit.uncertainty import mode_shape_variance
+
+    rng = np.random.default_rng(3)
+    z = np.linspace(0.2, 0.66, 24)[:, None] * np.ones((1, 5))
+    share = np.linspace(0.3, 1.0, 5)[None, :] * np.ones((24, 1))
+    z_ref, sigma_v = 0.4, 0.01
+    moved = []
+    for v in rng.normal(0.0, sigma_v, 4000):
+        u = -v
+        z1 = z * (1.0 + share * (np.exp(-u) - 1.0))
+        dgamma = v / z_ref
+        moved.append(z1 + share * (z1 / (1.0 + dgamma * z1) - z1) - z)
+    sd_mc = np.std(np.array(moved), axis=0)
+    sd = np.sqrt(mode_shape_variance(z, share, z_ref, sigma_v))
+    far = np.abs(z / z_ref - 1.0) > 0.1
+    np.testing.assert_allclose(sd[far], sd_mc[far], rtol=0.06)
+    assert sd[np.argmin(np.abs(z[:, 0] - z_ref)), 0] < 0.1 * sd.max()
+    # 4 mm at 0.66 m with full share: the tilt a 1 % mode error leaves on a tabletop
+    assert sd[-1, -1] == pytest.approx(0.66 * 0.65 * 0.01, rel=1e-6)

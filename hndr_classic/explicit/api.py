@@ -776,7 +776,25 @@ def _uncertainty(run: _Run, state: LevelState):
         z=z, c0=state.c0, fine=fine, coarse=coarse, samples=cfg.uncertainty_samples,
         tol=cfg.cg_tol, maxiter=cfg.cg_maxiter, z_lidar=run.z_lidar(lv),
         lidar_cells=int(run.zlow.size), path_weight=path_weight, path_sigma=cfg.pose_sigma_rel,
-        lidar_calib_sigma=cfg.uncertainty_lidar_scale_sigma, tie=tie)
+        lidar_calib_sigma=cfg.uncertainty_lidar_scale_sigma, tie=tie,
+        mode=_mode_uncertainty(run, z, share))
+
+
+def _mode_uncertainty(run: _Run, z: np.ndarray, share: np.ndarray) -> tuple[float, float] | None:
+    """Reference depth and width of the inverse-depth / rotation mode left to the
+    priors once the LiDAR pins the depth level (:func:`~.uncertainty.mode_shape_variance`):
+    ``(path_sigma^-2 + a_sigma^-2)^-1/2``, ``a_sigma`` the rotation priors' width along
+    the mode (:func:`~.poses.gamma_state`) at the reference depth. ``None`` without
+    pose refinement."""
+    cfg = run.cfg
+    if not (cfg.refine_poses and run.poses.frames):
+        return None
+    ok = np.isfinite(z) & (share >= 0.5)
+    z_ref = float(np.median(z[ok])) if ok.sum() >= 16 else float(np.nanmedian(z))
+    _, sigma_gamma = pose_step.gamma_state(run.poses)
+    a_sigma = sigma_gamma * z_ref
+    w = cfg.pose_sigma_rel ** -2 + (a_sigma ** -2 if np.isfinite(a_sigma) and a_sigma > 0 else 0.0)
+    return z_ref, float(w ** -0.5)
 
 
 def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> DepthResult:

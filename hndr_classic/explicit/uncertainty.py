@@ -389,11 +389,43 @@ def tie_variance(m1: np.ndarray, m2: np.ndarray, active: np.ndarray, z: np.ndarr
     return np.where(active, np.maximum(v, 0.0), 0.0)
 
 
+def mode_shape_variance(z: np.ndarray, share: np.ndarray, z_ref: float,
+                        sigma_v: float) -> np.ndarray:
+    """Depth variance left by the inverse-depth / rotation mode of the poses.
+
+    The images barely see the pair "rotate frame ``i`` by ``gamma m_i``, add
+    ``gamma`` to every inverse depth" (:func:`~.poses.inverse_depth_mode`), and the
+    LiDAR sees only the depth level it shares with the path scale: the gauge
+    (:func:`~.poses.split_gauge`) pins ``u + v`` (``u`` the log path scale, ``v =
+    gamma z_ref``) and leaves ``v`` given the level to the priors, with standard
+    deviation ``sigma_v = (path_sigma^-2 + a_sigma^-2)^-1/2``. A pixel's
+    photometric share then moves by ``dz = share z (u + v z / z_ref) =
+    share z v (z / z_ref - 1)``: nothing at the reference depth, a tilt of the
+    depth against inverse depth elsewhere (a tabletop 0.2-0.66 m deep).
+
+    Parameters
+    ----------
+    z, share : (H, W) arrays
+        Depth (m) and the photometric share ``c0``.
+    z_ref : float
+        The gauge's reference depth (m).
+    sigma_v : float
+        Of ``v`` given the depth level (relative).
+
+    Returns
+    -------
+    var : (H, W) float64 array (m^2)
+    """
+    z = np.asarray(z, np.float64)
+    return (np.asarray(share, np.float64) * z * (z / z_ref - 1.0) * sigma_v) ** 2
+
+
 def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: LevelSystem,
                                coarse: LevelSystem | None, samples: int, tol: float,
                                maxiter: int, z_lidar: np.ndarray, lidar_cells: int,
                                path_weight: float, path_sigma: float,
                                lidar_calib_sigma: float, tie: tuple | None = None,
+                               mode: tuple[float, float] | None = None,
                                seed: int = 0) -> DepthUncertainty:
     """All parts of ``depth_std`` on the finest level (see the module docstring).
 
@@ -415,6 +447,9 @@ def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: Le
     tie : (m1, m2, active, scale) or None
         The sweep's moments (already on this level's grid) and the gauge's scale
         since the sweep.
+    mode : (z_ref, sigma_v) or None
+        :func:`mode_shape_variance`'s reference depth and width (with pose
+        refinement); counted in ``var_scale``, the pose part.
     """
     var_photo = photometric_variance(fine, coarse, samples, tol, maxiter, seed)
     var_lidar = np.zeros_like(z)
@@ -432,6 +467,8 @@ def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: Le
     sig = scale_log_sigma(z, z_lidar, share, lidar_cells, path_weight, path_sigma,
                           lidar_calib_sigma)
     var_scale = (sig * share * z) ** 2
+    if mode is not None:
+        var_scale = var_scale + mode_shape_variance(z, share, mode[0], mode[1])
     var_tie = (np.zeros_like(z) if tie is None
                else tie_variance(tie[0], tie[1], tie[2], z, tie[3]))
     return DepthUncertainty(var_photo, var_scale, var_tie, fine.noise_var(), fine.tau(), sig)

@@ -285,6 +285,27 @@ def test_rolling_shutter_decision_takes_the_larger_estimate(coarse_ms, after_ms,
         max(after_ms, coarse_ms or 0.0))
 
 
+@pytest.mark.parametrize("coarse_ms,defer,kept", [
+    (1.0, False, False),   # clearly global-shutter: dropped before the pose level
+    (3.0, True, True),     # ambiguous: the model stays for the first pose round
+    (7.0, False, True),    # clearly rolling: kept at once
+])
+def test_rolling_shutter_decision_is_deferred_only_when_ambiguous(coarse_ms, defer, kept):
+    from types import SimpleNamespace
+
+    from hndr_classic.explicit.api import _rolling_decision_point
+    from hndr_classic.explicit.config import ClassicConfig
+
+    state = SimpleNamespace(readout_s=coarse_ms * 1e-3)
+    run = SimpleNamespace(cfg=ClassicConfig(), poses=SimpleNamespace(rolling=state),
+                          plan=SimpleNamespace(shapes=[(360, 480), (180, 240)]),
+                          pose_level=lambda lv: True, timings={}, rolling_kept=None)
+    assert _rolling_decision_point(run, lv=1, step=0) is False  # not the pose level
+    assert _rolling_decision_point(run, lv=0, step=1) is defer
+    assert (run.poses.rolling is state) is kept
+    assert ("rolling_shutter_readout_ms_coarse" in run.timings) is defer
+
+
 def _composed_maps(fg: RollingFrameGeometry, shape):
     """The module docstring's composition, evaluated step by step per pixel in
     float64: ``p_0 = z (d - tau_r w_r x d) - tau_r v_r``, ``p_q = R p_0 + t``,

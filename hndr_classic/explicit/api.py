@@ -597,6 +597,33 @@ def _rolling_shutter_decision(run: _Run, estimated: bool) -> None:
         run.poses.rolling = None
 
 
+#: The coarse levels' readout estimate (stored-path velocities) was measured as low as
+#: 0.39 of the true readout (5.9 of 15 ms, full resolution): below this fraction of
+#: ``rolling_shutter_min_readout_ms`` a bundle is taken for global-shutter at once.
+_COARSE_READOUT_ATTENUATION = 0.4
+
+
+def _rolling_decision_point(run: _Run, lv: int, step: int) -> bool:
+    """At the pose level, make the rolling-shutter decision now, or return True to
+    make it after the first pose round (``rolling_shutter_decision =
+    "after_pose_round"``): only where the coarse estimate is ambiguous, between
+    ``_COARSE_READOUT_ATTENUATION`` times the switch and the switch. A clear
+    estimate is decided at once: running the first pose round with a ~1 ms model on
+    a global-shutter bundle cost 2-4 % (480x360 seed 11 relief 1.216 -> 1.242 mm,
+    motorcycle 6.923 -> 7.181)."""
+    cfg = run.cfg
+    if lv != _pose_level(run.plan.shapes, cfg):
+        return False
+    state, switch = run.poses.rolling, cfg.rolling_shutter_min_readout_ms
+    if (state is not None and step > 0 and run.pose_level(lv) and cfg.estimate_readout
+            and cfg.rolling_shutter_decision == "after_pose_round" and switch > 0
+            and _COARSE_READOUT_ATTENUATION * switch <= state.readout_s * 1e3 < switch):
+        run.timings["rolling_shutter_readout_ms_coarse"] = state.readout_s * 1e3
+        return True
+    _rolling_shutter_decision(run, estimated=step > 0)
+    return False
+
+
 def _level_loop(run: _Run):
     """Coarse-to-fine depth (and pose) refinement (stage 4)."""
     cfg, plan = run.cfg, run.plan
@@ -607,13 +634,7 @@ def _level_loop(run: _Run):
         # coarser one before this level builds its own (at full resolution the
         # 960x720 problem was kept alive through the 1920x1440 solve)
         run.last_level = None
-        defer = (lv == _pose_level(plan.shapes, cfg) and step > 0 and run.pose_level(lv)
-                 and cfg.rolling_shutter_decision == "after_pose_round")
-        if lv == _pose_level(plan.shapes, cfg):
-            if defer and run.poses.rolling is not None:
-                run.timings["rolling_shutter_readout_ms_coarse"] = run.poses.rolling.readout_s * 1e3
-            else:
-                _rolling_shutter_decision(run, estimated=step > 0)
+        defer = _rolling_decision_point(run, lv, step)
         z_lidar = run.z_lidar(lv)
         problem = run.problem(lv, z_lidar)
         wts = _level_weights(cfg, problem)

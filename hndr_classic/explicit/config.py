@@ -276,13 +276,14 @@ class ClassicConfig:
         warps would cost 1.6-2x the time for nothing). 5 ms is half the lower end
         of phone sensors' 10-30 ms; 0 keeps the model on throughout.
     rolling_shutter_decision : str
-        When that test is made: ``"after_pose_round"`` after the pose level's first
-        pose round, where the velocities come from refined poses (a readout
-        estimated from the stored path's velocities is biased low by their noise:
-        at full resolution 15 ms renders read 5.9-7.3 ms after the one coarse
-        level, close to the 5 ms switch); ``"coarse"``: before the pose level.
-        Without pose refinement, or without a level coarser than the pose level,
-        it is made before the pose level.
+        When that test is made. ``"after_pose_round"``: before the pose level
+        where the coarse levels' estimate is clear, else (between 0.4x the switch
+        and the switch) after the pose level's first pose round, on the larger of
+        the two estimates (one from the stored path's velocities, biased low by
+        their noise: full-resolution 15 ms renders read 5.9-7.3 ms after the one
+        coarse level; one from refined poses). ``"coarse"``: always before the
+        pose level. Without pose refinement, or without a level coarser than the
+        pose level, it is made before the pose level.
     """
 
     patch_size: int = 11

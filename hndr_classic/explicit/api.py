@@ -810,8 +810,7 @@ def _mode_uncertainty(run: _Run, z: np.ndarray, share: np.ndarray) -> tuple[floa
     cfg = run.cfg
     if not (cfg.refine_poses and run.poses.frames):
         return None
-    ok = np.isfinite(z) & (share >= 0.5)
-    z_ref = float(np.median(z[ok])) if ok.sum() >= 16 else float(np.nanmedian(z))
+    z_ref = pose_step.mode_reference_depth(z, share)
     _, sigma_gamma = pose_step.gamma_state(run.poses)
     a_sigma = sigma_gamma * z_ref
     w = cfg.pose_sigma_rel ** -2 + (a_sigma ** -2 if np.isfinite(a_sigma) and a_sigma > 0 else 0.0)

@@ -554,6 +554,14 @@ def split_gauge(log_s_lidar: float, log_s_path: float, a_now: float, lidar_sigma
     return float(u), float(v)
 
 
+def mode_reference_depth(z: np.ndarray, weight: np.ndarray) -> float:
+    """The depth (metres) at which the gauge states the inverse-depth mode as a
+    relative depth: the median over pixels whose depth the photometry sets
+    (``weight >= 0.5``; all finite pixels if fewer than 16 are)."""
+    ok = np.isfinite(z) & (weight >= 0.5)
+    return float(np.median(z[ok])) if ok.sum() >= 16 else float(np.nanmedian(z))
+
+
 def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.ndarray,
               lidar_sigma: float, path_sigma: float, gamma_mode: bool = False
               ) -> tuple[float, float]:
@@ -573,8 +581,7 @@ def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.nda
     """
     s_l = lidar_scale(z, z_lidar, weight)
     s_p = poses.path_scale()
-    ok = np.isfinite(z) & (weight >= 0.5)
-    z_med = float(np.median(z[ok])) if ok.sum() >= 16 else float(np.nanmedian(z))
+    z_med = mode_reference_depth(z, weight)
     gamma, sigma_gamma = gamma_state(poses) if gamma_mode else (0.0, float("inf"))
     u, v = split_gauge(float(np.log(s_l)), float(np.log(s_p)), gamma * z_med,
                        lidar_sigma, path_sigma, sigma_gamma * z_med)

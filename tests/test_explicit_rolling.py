@@ -174,6 +174,8 @@ def test_readout_step_recovers_the_readout_time():
     from hndr_classic.synth import SynthConfig, plan_bundle
     from hndr_classic.synth.bundle import render_true_view
 
+    from types import SimpleNamespace
+
     n, qry = 25, (8, 16, 24)
     cfg = SynthConfig("relief", num_frames=n, seed=4, scale=4, motion="smooth",
                       readout_ms=30.0).with_exact_poses()
@@ -199,6 +201,34 @@ def test_readout_step_recovers_the_readout_time():
     # measured 25.1 ms (-16 %): the frames' velocities change within a readout (tremor)
     assert abs(state.readout_s - 0.030) < 0.006
     assert state.history[0]["accepted"]
+
+    # with each frame's pose profiled out (the default at the pose level): a pose
+    # can take up part of a line distortion, so the profiled curvature is lower, and
+    # equal to the fixed-pose one when the pose prior leaves no freedom
+    from hndr_classic.explicit.poses import FramePose, PosePrior
+    from hndr_classic.explicit.rolling import _readout_terms, _readout_terms_profiled
+
+    var = residual_variance(problem)
+    state.readout_s = 0.02
+    geo0, fp_free, fp_tight = build(), {}, {}
+    state.readout_s = 0.021
+    geo1 = build()
+    for i in qry:
+        fp_free[i] = FramePose(i, T_rel[i].copy(), T_rel[i].copy(), PosePrior(1e-3, 1e-3))
+        fp_tight[i] = FramePose(i, T_rel[i].copy(), T_rel[i].copy(), PosePrior(1e-12, 1e-12))
+    for fg0, fg1 in zip(geo0, geo1):
+        b, n, _ = _readout_terms(problem, fg0, fg1, 1e-3, gt)
+        _, h_free, _ = _readout_terms_profiled(problem, fg0, fg1, 1e-3, gt, fp_free[fg0.index],
+                                               plan.K, var)
+        g_t, h_tight, _ = _readout_terms_profiled(problem, fg0, fg1, 1e-3, gt,
+                                                  fp_tight[fg0.index], plan.K, var)
+        assert h_tight == pytest.approx(n / var, rel=1e-5)
+        assert g_t == pytest.approx(b / var, rel=1e-5)
+        assert 0 < h_free < 0.999 * h_tight
+    state.readout_s = 0.015
+    poses = SimpleNamespace(frames=fp_free, K_qry_levels={i: [plan.K] for i in qry})
+    readout_step(problem, build, gt, var, state, iterations=5, profile=(poses, 0))
+    assert abs(state.readout_s - 0.030) < 0.006
 
 
 @pytest.fixture(scope="module")

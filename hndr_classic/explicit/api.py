@@ -361,7 +361,9 @@ def _readout_round(run: _Run, pp: LevelProblem, lv: int, z: np.ndarray, var: flo
     if not state.estimate or run.cfg.readout_iterations == 0:
         return
     readout_step(pp, lambda: run.poses.geometries(frames, lv), z, var, state,
-                 run.cfg.readout_iterations)
+                 run.cfg.readout_iterations,
+                 profile=(run.poses, lv) if run.cfg.readout_profile_poses and velocities
+                 else None)
 
 
 def _pose_problem(problem: LevelProblem, blur_px: float) -> LevelProblem:

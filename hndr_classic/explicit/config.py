@@ -284,6 +284,15 @@ class ClassicConfig:
         coarse level; one from refined poses). ``"coarse"``: always before the
         pose level. Without pose refinement, or without a level coarser than the
         pose level, it is made before the pose level.
+    readout_profile_poses : bool
+        At the pose level, take each readout step with every frame's pose
+        correction profiled out (a Schur complement of the frame's pose-and-readout
+        Gauss-Newton system, ``rolling._readout_terms_profiled``): a frame's pose
+        takes up part of its line distortion, and a step at fixed poses sees only
+        the rest (480x360 15 ms motorcycle: 10.0 ms with fixed poses, 13.7 ms
+        profiled). ``False``: fixed poses. The coarse levels always use fixed
+        poses: their estimate decides the rolling-shutter switch, and profiled it
+        was noisier on a global-shutter render (5.2 ms instead of 3.6 ms).
     """
 
     patch_size: int = 11
@@ -359,6 +368,7 @@ class ClassicConfig:
     pose_line: str = "middle"
     rolling_shutter_min_readout_ms: float = 5.0
     rolling_shutter_decision: str = "after_pose_round"
+    readout_profile_poses: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

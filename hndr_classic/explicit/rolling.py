@@ -33,9 +33,11 @@ the refined poses move between frames.
 
 Readout time (:func:`readout_step`): one unknown per bundle with a Gaussian prior
 (``readout_ms``, ``readout_sigma_ms``), estimated by Gauss-Newton steps on the
-photometric objective at fixed depth and poses after each pose round (the derivative
-of every warped pixel w.r.t. the readout is taken by a forward difference of the
-warp, which is affine in the readout to first order).
+photometric objective at fixed depth after each pose round (the derivative of every
+warped pixel w.r.t. the readout is taken by a forward difference of the warp, which
+is affine in the readout to first order). At the pose level each frame's pose
+correction is profiled out of the step (:func:`_readout_terms_profiled`): a frame's
+pose takes up part of its line distortion, so a step at fixed poses is biased low.
 """
 
 from __future__ import annotations
@@ -330,6 +332,55 @@ def _readout_terms(problem: LevelProblem, fg0: FrameGeometry, fg1: FrameGeometry
             energy)
 
 
+def _readout_terms_profiled(problem: LevelProblem, fg0: FrameGeometry, fg1: FrameGeometry,
+                            delta_s: float, z: np.ndarray, fp, K_qry: np.ndarray,
+                            var: float) -> tuple[float, float, float]:
+    """One frame's readout gradient and curvature with its own pose correction
+    profiled out (a Schur complement of the frame's 7x7 pose-and-readout
+    Gauss-Newton system, pose prior included): a frame's pose can take up part of
+    its line distortion (a roll, a shear-like rotation), and a readout step at fixed
+    poses then sees only what is left.
+
+    Returns ``(g, h, energy)``: half the gradient and half the curvature of
+    ``E / var + pose prior`` along the readout, and the frame's energy.
+    """
+    from hndr_classic.explicit.poses import flow_jacobian_pose
+
+    img = problem.get_image(fg0.index)
+    a0, a1, a2, k0, k1, k2 = fg0.maps(fg0.rays(problem.shape))
+    h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
+    front = h2 > 1e-6
+    inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
+    uq, vq = h0 * inv, h1 * inv
+    u1, v1, _, _, _ = fg1.warp(z, fg1.rays(problem.shape))
+    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
+    du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
+    J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
+    J.append((gu * (u1 - uq) + gv * (v1 - vq)) * (mf / np.float32(delta_s)))
+    C = problem._G(e * e)
+    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
+    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
+    W = problem._G(w) * mf
+    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
+    N = np.empty((7, 7))
+    b = np.empty(7)
+    for r in range(7):
+        WJr = W * J[r]
+        b[r] = float(np.sum(WJr * e, dtype=np.float64))
+        for c in range(r, 7):
+            N[r, c] = N[c, r] = float(np.sum(WJr * J[c], dtype=np.float64))
+    N /= var
+    b /= var
+    wp = fp.prior.weight(fp.xi)
+    A = N[:6, :6] + np.diag(wp * fp.prior.precision)
+    grad = b[:6] + wp * fp.prior.precision * fp.xi
+    try:
+        x = np.linalg.solve(A, N[:6, 6])
+    except np.linalg.LinAlgError:
+        return float(b[6]), float(N[6, 6]), energy
+    return float(b[6] - x @ grad), float(max(N[6, 6] - N[:6, 6] @ x, 0.0)), energy
+
+
 def readout_objective(problem: LevelProblem, geometries, z: np.ndarray, var: float,
                       state: RollingState) -> float:
     """Photometric energy of all frames / var plus the readout prior."""
@@ -345,7 +396,8 @@ def readout_objective(problem: LevelProblem, geometries, z: np.ndarray, var: flo
 
 
 def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state: RollingState,
-                 iterations: int = 2, delta_s: float = 1e-3, max_step_s: float = 0.01) -> float:
+                 iterations: int = 2, delta_s: float = 1e-3, max_step_s: float = 0.01,
+                 profile=None) -> float:
     """Gauss-Newton steps on the readout time at fixed depth and poses.
 
     Parameters
@@ -359,6 +411,9 @@ def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state:
         Photometric residual variance (as in the pose step).
     state : RollingState
         Updated in place.
+    profile : (PoseSet, level) or None
+        Profile every frame's pose correction out of the step
+        (:func:`_readout_terms_profiled`); ``None``: poses held fixed.
 
     Returns
     -------
@@ -374,13 +429,20 @@ def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state:
         state.readout_s = r0
         b = N = E0 = 0.0
         for fg0, fg1 in zip(geo0, geo1):
-            bb, nn, ee = _readout_terms(problem, fg0, fg1, delta_s, z)
+            if profile is None:
+                bb, nn, ee = _readout_terms(problem, fg0, fg1, delta_s, z)
+                bb, nn = bb / var, nn / var
+            else:
+                poses, lv = profile
+                bb, nn, ee = _readout_terms_profiled(
+                    problem, fg0, fg1, delta_s, z, poses.frames[fg0.index],
+                    poses.K_qry_levels[fg0.index][lv], var)
             b += bb
             N += nn
             E0 += ee
         E0 = E0 / var + P * (r0 - state.prior_s) ** 2
-        g = b / var + P * (r0 - state.prior_s)
-        step = -g / (N / var + P)
+        g = b + P * (r0 - state.prior_s)
+        step = -g / (N + P)
         step = float(np.clip(step, -max_step_s, max_step_s))
         accepted = False
         for _half in range(2):
@@ -394,7 +456,7 @@ def readout_step(problem: LevelProblem, build, z: np.ndarray, var: float, state:
         if not accepted:
             state.readout_s = r0
         state.history.append({"readout_ms": state.readout_s * 1e3, "accepted": accepted,
-                              "gradient": g, "curvature": N / var + P})
+                              "gradient": g, "curvature": N + P})
         if not accepted:
             break
     return state.readout_s

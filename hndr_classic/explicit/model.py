@@ -267,6 +267,30 @@ class LevelProblem:
                 self._rays[fg.index] = r
         return r
 
+    def patch_weights(self, e: np.ndarray, mf: np.ndarray) -> tuple[np.ndarray, float]:
+        """IRLS weights of one frame's residual spread back onto pixels, and the
+        frame's robust energy.
+
+        Parameters
+        ----------
+        e, mf : (H, W) float32 arrays
+            Residual and in-bounds mask (:meth:`sampled_residual`).
+
+        Returns
+        -------
+        W : (H, W) float32 array
+            ``G * (rho'(G * e^2) full) * mf``: the patch energy is a Gaussian-filtered
+            per-pixel product, so its gradient is the filtered weight times the
+            per-pixel one (``full``: the whole patch in bounds and in the mask).
+        energy : float
+            ``sum rho(G * e^2) full``.
+        """
+        C = self._G(e * e)
+        full = (self._G(mf) > 0.999).astype(np.float32) * self.mask.astype(np.float32)
+        w = robust_weight(C, self.scale2, self.robust).astype(np.float32) * full
+        energy = float(np.sum(robust_rho(C, self.scale2, self.robust) * full, dtype=np.float64))
+        return self._G(w) * mf, energy
+
     def frame_residuals(self, fg: FrameGeometry, z: np.ndarray, image=None):
         """Per-pixel residual, depth derivative and validity for one frame.
 

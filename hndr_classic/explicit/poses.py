@@ -56,8 +56,6 @@ import numpy as np
 from hndr_classic.explicit.model import (
     FrameGeometry,
     LevelProblem,
-    robust_rho,
-    robust_weight,
 )
 from hndr_classic.geometry.pose import invert_rigid, so3_exp, so3_log
 
@@ -293,6 +291,32 @@ def flow_jacobian_pose(h0: np.ndarray, h1: np.ndarray, h2: np.ndarray, K_qry: np
     return du, dv
 
 
+def normal_equations(J: list, W: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``N = sum W J J^T`` and ``b = sum W J e`` over pixels, float64.
+
+    Parameters
+    ----------
+    J : list of n (H, W) float32 arrays
+        Per-pixel derivatives of the residual, one map per unknown.
+    W, e : (H, W) float32 arrays
+        Weights and residual.
+
+    Returns
+    -------
+    N : (n, n) array
+    b : (n,) array
+    """
+    n = len(J)
+    N = np.empty((n, n))
+    b = np.empty(n)
+    for r in range(n):
+        WJr = W * J[r]
+        b[r] = float(np.sum(WJr * e, dtype=np.float64))
+        for c in range(r, n):
+            N[r, c] = N[c, r] = float(np.sum(WJr * J[c], dtype=np.float64))
+    return N, b
+
+
 def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
                           z: np.ndarray, image: np.ndarray | None = None,
                           jac_scale: np.ndarray | None = None) -> PoseNormalEquations:
@@ -331,18 +355,8 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
         du = [d * jac_scale for d in du]
         dv = [d * jac_scale for d in dv]
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
-    C = problem._G(e * e)
-    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
-    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
-    W = problem._G(w) * mf
-    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
-    N = np.empty((6, 6))
-    b = np.empty(6)
-    WJ = [W * Jk for Jk in J]
-    for r in range(6):
-        b[r] = float(np.sum(WJ[r] * e, dtype=np.float64))
-        for c in range(r, 6):
-            N[r, c] = N[c, r] = float(np.sum(WJ[r] * J[c], dtype=np.float64))
+    W, energy = problem.patch_weights(e, mf)
+    N, b = normal_equations(J, W, e)
     sub = (slice(None, None, 4), slice(None, None, 4))
     sel = (W[sub] > 0)
     disp = np.stack([np.stack([d[sub][sel] for d in du]),

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hndr_classic.explicit.model import FrameGeometry, LevelProblem, robust_rho, robust_weight
+from hndr_classic.explicit.model import FrameGeometry, LevelProblem, robust_rho
 from hndr_classic.geometry.pose import skew
 from hndr_classic.geometry.rolling_shutter import POSE_LINES, RollingShutter, path_velocities
 
@@ -323,11 +323,7 @@ def _readout_terms(problem: LevelProblem, fg0: FrameGeometry, fg1: FrameGeometry
     u1, v1, _, _, _ = fg1.warp(z, fg1.rays(problem.shape))
     e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
     J = (gu * (u1 - uq) + gv * (v1 - vq)) * (mf / np.float32(delta_s))
-    C = problem._G(e * e)
-    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
-    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
-    W = problem._G(w) * mf
-    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
+    W, energy = problem.patch_weights(e, mf)
     return (float(np.sum(W * J * e, dtype=np.float64)), float(np.sum(W * J * J, dtype=np.float64)),
             energy)
 
@@ -344,7 +340,7 @@ def _readout_terms_profiled(problem: LevelProblem, fg0: FrameGeometry, fg1: Fram
     Returns ``(g, h, energy)``: half the gradient and half the curvature of
     ``E / var + pose prior`` along the readout, and the frame's energy.
     """
-    from hndr_classic.explicit.poses import flow_jacobian_pose
+    from hndr_classic.explicit.poses import flow_jacobian_pose, normal_equations
 
     img = problem.get_image(fg0.index)
     a0, a1, a2, k0, k1, k2 = fg0.maps(fg0.rays(problem.shape))
@@ -357,18 +353,8 @@ def _readout_terms_profiled(problem: LevelProblem, fg0: FrameGeometry, fg1: Fram
     du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     J.append((gu * (u1 - uq) + gv * (v1 - vq)) * (mf / np.float32(delta_s)))
-    C = problem._G(e * e)
-    full = (problem._G(mf) > 0.999).astype(np.float32) * problem.mask.astype(np.float32)
-    w = robust_weight(C, problem.scale2, problem.robust).astype(np.float32) * full
-    W = problem._G(w) * mf
-    energy = float(np.sum(robust_rho(C, problem.scale2, problem.robust) * full, dtype=np.float64))
-    N = np.empty((7, 7))
-    b = np.empty(7)
-    for r in range(7):
-        WJr = W * J[r]
-        b[r] = float(np.sum(WJr * e, dtype=np.float64))
-        for c in range(r, 7):
-            N[r, c] = N[c, r] = float(np.sum(WJr * J[c], dtype=np.float64))
+    W, energy = problem.patch_weights(e, mf)
+    N, b = normal_equations(J, W, e)
     N /= var
     b /= var
     wp = fp.prior.weight(fp.xi)

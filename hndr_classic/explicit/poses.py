@@ -317,6 +317,32 @@ def normal_equations(J: list, W: np.ndarray, e: np.ndarray) -> tuple[np.ndarray,
     return N, b
 
 
+def warp_pose_jacobian(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
+                       z: np.ndarray, image: np.ndarray | None = None):
+    """Warp one query frame at depth ``z``, with the flow's pose Jacobian.
+
+    Returns
+    -------
+    e, gu, gv, mf : (H, W) float32 arrays
+        :meth:`~.model.LevelProblem.sampled_residual` at the warped pixels.
+    uq, vq : (H, W) float32 arrays
+        The query pixels.
+    du, dv : lists of six (H, W) float32 arrays
+        :func:`flow_jacobian_pose` there.
+    """
+    img = problem.get_image(fg.index) if image is None else image
+    z = np.asarray(z, np.float32)
+    # fresh rays, not the problem's cache: they change with every rotation step
+    a0, a1, a2, k0, k1, k2 = fg.maps(fg.rays(problem.shape))
+    h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
+    front = h2 > 1e-6
+    inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
+    uq, vq = h0 * inv, h1 * inv
+    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
+    du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
+    return e, gu, gv, mf, uq, vq, du, dv
+
+
 def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.ndarray,
                           z: np.ndarray, image: np.ndarray | None = None,
                           jac_scale: np.ndarray | None = None) -> PoseNormalEquations:
@@ -341,16 +367,7 @@ def pose_normal_equations(problem: LevelProblem, fg: FrameGeometry, K_qry: np.nd
     -------
     PoseNormalEquations
     """
-    img = problem.get_image(fg.index) if image is None else image
-    z = np.asarray(z, np.float32)
-    # fresh rays, not the problem's cache: they change with every rotation step
-    a0, a1, a2, k0, k1, k2 = fg.maps(fg.rays(problem.shape))
-    h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
-    front = h2 > 1e-6
-    inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
-    uq, vq = h0 * inv, h1 * inv
-    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
-    du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
+    e, gu, gv, mf, _, _, du, dv = warp_pose_jacobian(problem, fg, K_qry, z, image)
     if jac_scale is not None:
         du = [d * jac_scale for d in du]
         dv = [d * jac_scale for d in dv]

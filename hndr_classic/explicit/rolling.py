@@ -340,17 +340,10 @@ def _readout_terms_profiled(problem: LevelProblem, fg0: FrameGeometry, fg1: Fram
     Returns ``(g, h, energy)``: half the gradient and half the curvature of
     ``E / var + pose prior`` along the readout, and the frame's energy.
     """
-    from hndr_classic.explicit.poses import flow_jacobian_pose, normal_equations
+    from hndr_classic.explicit.poses import normal_equations, warp_pose_jacobian
 
-    img = problem.get_image(fg0.index)
-    a0, a1, a2, k0, k1, k2 = fg0.maps(fg0.rays(problem.shape))
-    h0, h1, h2 = z * a0 + k0, z * a1 + k1, z * a2 + k2
-    front = h2 > 1e-6
-    inv = (1.0 / np.where(front, h2, np.float32(1.0))).astype(np.float32)
-    uq, vq = h0 * inv, h1 * inv
+    e, gu, gv, mf, uq, vq, du, dv = warp_pose_jacobian(problem, fg0, K_qry, z)
     u1, v1, _, _, _ = fg1.warp(z, fg1.rays(problem.shape))
-    e, gu, gv, mf = problem.sampled_residual(img, uq, vq, front)
-    du, dv = flow_jacobian_pose(h0, h1, h2, K_qry)
     J = [(gu * du[k] + gv * dv[k]) * mf for k in range(6)]
     J.append((gu * (u1 - uq) + gv * (v1 - vq)) * (mf / np.float32(delta_s)))
     W, energy = problem.patch_weights(e, mf)

@@ -380,3 +380,79 @@ def test_scale_check_scales_the_scene_and_not_the_images(tabletop, tmp_path):
     np.testing.assert_allclose(v3, v1, atol=1e-3)
     with pytest.raises(SystemExit, match="--scales"):
         mod.main([str(tabletop.path), "--scales", "1,-3"])
+
+
+def test_temporal_selection_averages_each_pixels_best_valid_frames(monkeypatch):
+    """``_selected_frame_costs`` against hand-computed values: per pixel, the mean of
+    the ``ceil(fraction F)`` lowest frame costs among the frames whose patch is
+    inside the image; fewer valid frames are averaged as they are, none gives 0."""
+    from hndr_classic.explicit import solver
+
+    # 4 frames, 1 hypothesis, 3 pixels: frame costs per pixel, and validity
+    frame_costs = np.array([[1.0, 4.0, 7.0], [5.0, 3.0, 8.0], [2.0, 9.0, 6.0],
+                            [9.0, 1.0, 5.0]], np.float32)
+    inside = np.array([[True, True, False], [True, True, False], [True, False, False],
+                       [True, False, True]])
+
+    def fake_cost(problem, fg, img, rays, zk, inside=False):
+        return frame_costs[fg.index][None, :], inside_map[fg.index][None, :]
+
+    inside_map = inside
+    monkeypatch.setattr(solver, "_hypothesis_cost", fake_cost)
+
+    class Problem:
+        shape = (1, 3)
+
+        @staticmethod
+        def get_image(i):
+            return None
+
+        @staticmethod
+        def rays(fg):
+            return None
+
+    from types import SimpleNamespace
+
+    frames = [SimpleNamespace(index=f) for f in range(4)]
+    calls = []
+    out = solver._selected_frame_costs(Problem, frames, [np.zeros((1, 3))], 0.5,
+                                       lambda: calls.append(1))
+    # pixel 0: all valid, best two of (1, 5, 2, 9) -> 1.5
+    # pixel 1: valid (4, 3), best two -> 3.5 (frame 3's 1.0 is outside the image)
+    # pixel 2: only frame 3 valid -> 5.0
+    np.testing.assert_allclose(out[0, 0], [1.5, 3.5, 5.0])
+    assert len(calls) == 4  # once per frame, as the streamed sweep reports
+    inside_map = np.zeros_like(inside)
+    out = solver._selected_frame_costs(Problem, frames, [np.zeros((1, 3))], 0.5, None)
+    np.testing.assert_array_equal(out[0, 0], 0.0)
+
+
+def test_temporal_selection_reduces_foreground_fattening(tabletop):
+    """Beside a foreground edge a background pixel is hidden in some frames; averaging
+    each pixel's best half of the frames (the default) lowers the sweep's error on
+    the background side of occluding edges, where the all-frames average gives the
+    pixel the foreground's depth (seed 1, not a seed the option was measured on)."""
+    from scipy import ndimage
+
+    from hndr_classic.explicit.config import ClassicConfig
+    from hndr_classic.explicit.solver import plane_sweep
+
+    b, cfg = tabletop, ClassicConfig()
+    p, zl, fgs, radius = _sweep_problem(b, cfg)
+    gt = b.gt_depth.astype(np.float64)
+    ok = evaluation_mask(gt)
+    # background side: a pixel within 3 px is nearer by more than 5 %
+    g = np.where(ok, gt, np.inf)
+    bg = ok & (ndimage.minimum_filter(g, size=7) < 0.95 * gt)
+    errs = {}
+    for frac in (1.0, cfg.search_best_frames):
+        z, _ = plane_sweep(p, zl, fgs, cfg.search_candidates, radius, cfg.search_margin_m,
+                           cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
+                           cfg.alpha, min_range_rel=cfg.search_min_range_rel,
+                           best_frames=frac)
+        errs[frac] = (float(np.mean(np.abs(z - gt)[bg])), float(np.mean(np.abs(z - gt)[ok])))
+    print({k: tuple(round(1e3 * e, 3) for e in v) for k, v in errs.items()})
+    (bg_all, all_all), (bg_sel, all_sel) = errs[1.0], errs[cfg.search_best_frames]
+    assert cfg.search_best_frames < 1.0
+    assert bg_sel < 0.95 * bg_all
+    assert all_sel < all_all

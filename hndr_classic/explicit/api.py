@@ -498,7 +498,8 @@ def _search(run: _Run) -> float:
         cfg.search_shift_px, cfg.search_accept, cfg.search_min_range_m,
         cfg.alpha if cfg.search_alpha is None else cfg.search_alpha,
         lo=lo, hi=hi, progress=lambda: run.bar.update(cfg.search_candidates + 1),
-        stats=run.search_stats, min_range_rel=cfg.search_min_range_rel)
+        stats=run.search_stats, min_range_rel=cfg.search_min_range_rel,
+        best_frames=cfg.search_best_frames)
     run.timings["search_seconds"] = run.timings.get("search_seconds", 0.0) + time.perf_counter() - t0
     if run.search_stats is not None:
         run.timings["uncertainty_sweep_seconds"] = (run.timings.get("uncertainty_sweep_seconds", 0.0)

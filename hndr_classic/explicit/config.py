@@ -112,6 +112,14 @@ class ClassicConfig:
         Range widened by this much on each side (metres), plus 2 % of depth.
     search_frames : int
         Query frames used by the search (largest baselines first).
+    search_best_frames : float
+        In ``(0, 1]``: per pixel and hypothesis, the search averages only this
+        fraction of its frames, those with the lowest patch costs ("temporal
+        selection", :func:`~.solver.plane_sweep`). A background pixel beside a
+        foreground edge is hidden in the frames whose baseline moves the edge over
+        it; for a straight edge and baselines spread around the reference that is at
+        most half of them, hence 0.5 (the geometry, not a fit). 1 averages all
+        frames (the sweep before this option).
     search_accept : float
         A hypothesis replaces the LiDAR depth only if it lowers the pixel's cost
         by more than ``search_accept * s^2`` (``s^2`` of the search level).
@@ -325,6 +333,7 @@ class ClassicConfig:
     search_window_sigmas: float = 3.0
     search_margin_m: float = 0.003
     search_frames: int = 12
+    search_best_frames: float = 0.5
     search_accept: float = 0.02
     search_alpha: float | None = 0.0
     search_patch_size: int = 7
@@ -388,7 +397,8 @@ _CHOICES = {
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
              "pose_sigma_rel", "pose_robust_k", "lidar_scale_sigma", "search_window_sigmas",
-             "readout_sigma_ms", "velocity_sigma_deg_s", "velocity_sigma_mm_s"}
+             "readout_sigma_ms", "velocity_sigma_deg_s", "velocity_sigma_mm_s",
+             "search_best_frames"}
 _NONNEG = {"alpha", "smooth_weight", "smooth_min_weight", "conf_prior_weight",
            "lm_damping", "search_margin_m", "search_window_px", "search_accept",
            "search_min_range_m", "search_min_range_rel", "pose_blur_px", "uncertainty_lidar_scale_sigma",
@@ -410,6 +420,7 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "search_max_width": 100_000, "search_candidates": 1024,
         "search_window_px": 10_000.0, "search_margin_m": 10.0, "search_frames": 10_000,
         "search_accept": 1e6, "search_alpha": 1e6, "search_shift_px": 64,
+        "search_best_frames": 1.0,
         "search_min_range_m": 100.0, "search_min_range_rel": 10.0, "max_frames_per_pass": 100_000,
         "fine_max_frames": 100_000, "fine_level_pixels": 1_000_000_000, "border_px": 10_000,
         "exact_sampling_max_pixels": 1_000_000_000, "depth_min_m": 100.0,

@@ -21,6 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -304,11 +305,84 @@ def solve_level(problem: LevelProblem, st: LevelState, wts: LevelWeights, iterat
     return st, d, log
 
 
+def _hypothesis_cost(problem: LevelProblem, fg, img: np.ndarray, rays, zk: np.ndarray,
+                     inside: bool = False):
+    """Robust patch cost of one per-pixel depth hypothesis in one frame.
+
+    Returns
+    -------
+    cost : (H, W) float32 array
+        ``rho(G * e^2)`` inside the photometric mask, 0 outside it.
+    inside : (H, W) bool array or None
+        With ``inside``: every pixel of the ``K x K`` patch samples the query image
+        (in front of it, inside its bounds).
+    """
+    Hq, Wq = img.shape
+    uq, vq, _, _, front = fg.warp(zk, rays)
+    m = front & (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+    e = (sample(img, uq, vq, False) - problem.I_ref) * m
+    C = problem._G(e * e)
+    cost = (robust_rho(C, problem.scale2, problem.robust) * problem.mask).astype(np.float32)
+    if not inside:
+        return cost, None
+    K = problem.patch_size
+    return cost, cv2.erode(m.view(np.uint8), np.ones((K, K), np.uint8),
+                           borderType=cv2.BORDER_CONSTANT, borderValue=1) > 0
+
+
+def _mean_frame_costs(problem: LevelProblem, frames, hyp, progress) -> np.ndarray:
+    """``(n, H, W)`` frame-averaged hypothesis costs, one frame at a time (streamed).
+
+    A patch partly outside a frame counts with its inside part only."""
+    costs = np.zeros((len(hyp),) + problem.shape, np.float32)
+    for fg in frames:
+        img = problem.get_image(fg.index)
+        rays = problem.rays(fg)
+        for k, zk in enumerate(hyp):
+            costs[k] += _hypothesis_cost(problem, fg, img, rays, zk)[0]
+        if progress is not None:
+            progress()
+    costs /= max(len(frames), 1)
+    return costs
+
+
+def _selected_frame_costs(problem: LevelProblem, frames, hyp, fraction: float,
+                          progress) -> np.ndarray:
+    """``(n, H, W)`` hypothesis costs averaged over each pixel's best
+    ``ceil(fraction F)`` frames (:func:`plane_sweep`, ``best_frames``).
+
+    One hypothesis at a time, all frames against it: the working set is ``F``
+    cost maps plus the frames' rays (kept for the sweep), never ``F n`` maps.
+    Frames whose patch leaves the image are skipped; a pixel with fewer valid
+    frames than the selection averages those it has (cost 0 with none).
+    """
+    F = len(frames)
+    keep = max(1, int(np.ceil(fraction * F)))
+    images = [problem.get_image(fg.index) for fg in frames]
+    rays = [problem.rays(fg) for fg in frames]
+    costs = np.zeros((len(hyp),) + problem.shape, np.float32)
+    per = np.empty((F,) + problem.shape, np.float32)
+    for k, zk in enumerate(hyp):
+        for f, fg in enumerate(frames):
+            cost, ok = _hypothesis_cost(problem, fg, images[f], rays[f], zk, inside=True)
+            per[f] = np.where(ok, cost, np.inf)
+        best = np.partition(per, keep - 1, axis=0)[:keep] if keep < F else per
+        finite = np.isfinite(best)
+        n_ok = finite.sum(axis=0)
+        total = np.where(finite, best, 0.0).sum(axis=0)
+        costs[k] = np.where(n_ok > 0, total / np.maximum(n_ok, 1), 0.0)
+        if progress is not None:  # F calls in all, as the frame-streamed sweep makes
+            for _ in range((k + 1) * F // len(hyp) - k * F // len(hyp)):
+                progress()
+    return costs
+
+
 # ------------------------------------------------------------------ search
 def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: int,
                 radius_px: float, margin_m: float, shift_px: int, accept: float,
                 min_range_m: float, alpha: float, lo=None, hi=None, progress=None,
-                stats: dict | None = None, min_range_rel: float = 0.0):
+                stats: dict | None = None, min_range_rel: float = 0.0,
+                best_frames: float = 1.0):
     """Per-pixel plane sweep between the local minimum and maximum of the LiDAR depth.
 
     Near a depth edge the blurred phone depth ``Z_l`` mixes foreground and
@@ -325,6 +399,15 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     ``shift_px // 2`` away; without it a background pixel next to a textured
     foreground object takes the object's depth, its patch being dominated by the
     object's texture: "foreground fattening").
+
+    With ``best_frames < 1`` the frame average is taken, per pixel and hypothesis,
+    over only the ``ceil(best_frames F)`` frames (of ``F``) whose patch costs are
+    lowest ("temporal selection"): a background pixel beside a foreground edge is
+    hidden by the foreground in the frames whose baseline moves the edge over it,
+    and for a straight edge and baselines spread around the reference that is at
+    most half of them; those frames' costs penalise the true depth and not the
+    foreground's, which pushed the winner to the foreground. Frames whose patch
+    leaves the image do not take part.
 
     A pixel takes the winning hypothesis (refined by a parabola through its
     neighbours) only where
@@ -352,6 +435,8 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
         Search frames.
     progress : callable, optional
         Called once per frame.
+    best_frames : float
+        In ``(0, 1]``: the fraction of the frames averaged per pixel (1: all).
     stats : dict, optional
         If given, receives ``m1``, ``m2`` (first and second moments of the
         hypotheses' discrete posterior at temperature ``accept * s^2``,
@@ -377,24 +462,13 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     n = candidates
     hyp = [(lo + (hi - lo) * (k / (n - 1))).astype(np.float32) for k in range(n)]
     hyp.append(z_lidar.astype(np.float32))  # the LiDAR depth itself, last
-    costs = np.zeros((n + 1,) + z_lidar.shape, np.float32)
-    pm = problem.mask.astype(np.float32)
+    if not 0.0 < best_frames <= 1.0:
+        raise ValueError(f"best_frames: must be in (0, 1], got {best_frames}")
     s2 = problem.scale2
-    for fg in frames:
-        # one frame at a time (streamed), every hypothesis against it
-        img = problem.get_image(fg.index)
-        rays = problem.rays(fg)
-        Hq, Wq = img.shape
-        for k, zk in enumerate(hyp):
-            uq, vq, _, _, front = fg.warp(zk, rays)
-            m = front & (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
-            Wimg = sample(img, uq, vq, False)
-            e = (Wimg - problem.I_ref) * m
-            C = problem._G(e * e)
-            costs[k] += (robust_rho(C, s2, problem.robust) * pm).astype(np.float32)
-        if progress is not None:
-            progress()
-    costs /= max(len(frames), 1)
+    if best_frames < 1.0 and len(frames) > 1:
+        costs = _selected_frame_costs(problem, frames, hyp, best_frames, progress)
+    else:
+        costs = _mean_frame_costs(problem, frames, hyp, progress)
     for k, zk in enumerate(hyp):
         costs[k] += np.float32(alpha) * (zk - z_lidar.astype(np.float32)) ** 2
         if shift_px > 1:

@@ -32,6 +32,8 @@ def test_json_then_overrides(tmp_path):
     ({"patch_size": "11"}, "patch_size"),
     ({"alpha": -1}, "alpha"),
     ({"alpha": True}, "alpha"),
+    ({"search_best_frames": 0.0}, "search_best_frames"),
+    ({"search_best_frames": 1.5}, "search_best_frames"),
     ({"robust": "tukey"}, "robust"),
     ({"lidar_init": "phone"}, "lidar_init"),
     ({"use_offsets": 1}, "use_offsets"),

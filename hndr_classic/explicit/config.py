@@ -120,9 +120,9 @@ class ClassicConfig:
         it; for a straight edge and baselines spread around the reference that is at
         most half of them, hence 0.5 (the geometry, not a fit). 1 averages all
         frames (the sweep before this option). Measured: better on every 480x360
-        bundle checked, mixed at full resolution, where the search frames of a
-        smooth-motion bundle all lie along one direction
-        (docs/explicit-solver.md, "Temporal selection").
+        bundle checked, mixed at full resolution (better with a global shutter,
+        worse with a rolling shutter; docs/explicit-solver.md, "Temporal
+        selection").
     search_accept : float
         A hypothesis replaces the LiDAR depth only if it lowers the pixel's cost
         by more than ``search_accept * s^2`` (``s^2`` of the search level).

@@ -349,6 +349,25 @@ def test_cli_renders_and_summarises(tmp_path, capsys):
         assert not np.allclose(b.T_cam_from_world, b.gt_T_cam_from_world, atol=1e-7)
 
 
+def test_cli_exposure_jitter_scales_each_frame_by_its_gain(tmp_path, capsys):
+    from hndr_classic.synth.bundle import exposure_gains
+
+    out = tmp_path / "ex.npz"
+    args = _parser().parse_args(["synth", "--scene", "tabletop", "--frames", "3", "--seed", "2",
+                                 "--scale", "4", "--exact-poses", "--exposure-jitter-pct", "5",
+                                 "--out", str(out)])
+    assert args.func(args) == 0
+    assert "exposure: per-frame gain" in capsys.readouterr().out
+    g = exposure_gains(SynthConfig("tabletop", num_frames=3, seed=2, scale=4,
+                                   exposure_jitter_pct=5.0))
+    assert np.std(g) > 0.01
+    with load_bundle(out) as b:
+        means = [float(b.image(i).astype(np.float64).mean()) for i in range(3)]
+    # the frames barely move: their mean brightness ratios are the gains' (clipping aside)
+    for i in (1, 2):
+        assert means[i] / means[0] == pytest.approx(g[i] / g[0], rel=5e-3)
+
+
 def test_cli_bad_input_raises_hndr_error(tmp_path):
     for argv in (["--scene", "nope"], ["--scene", "relief", "--scale", "3"]):
         args = _parser().parse_args(["synth", *argv, "--out", str(tmp_path / "x.npz")])

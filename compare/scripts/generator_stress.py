@@ -40,6 +40,7 @@ DEFAULT_VARIANTS = (
     "lidar_noise_mm=3",
     "lidar_bias_mm=8",
     "image_noise_dn=5",
+    "exposure_jitter_pct=2",
     "shake_baseline_mm=3", "shake_baseline_mm=12",
 )
 

@@ -31,6 +31,7 @@ import numpy as np
 from hndr_classic.bundle.reader import Bundle
 from hndr_classic.errors import HndrError
 from hndr_classic.explicit.config import ClassicConfig, load_config
+from hndr_classic.explicit import brightness
 from hndr_classic.explicit import poses as pose_step
 from hndr_classic.explicit.model import LevelProblem
 from hndr_classic.explicit.solver import (
@@ -84,6 +85,8 @@ class FrameCache:
     def __init__(self, bundle: Bundle, frames, shapes, bar=None):
         self.shapes = shapes
         self.store: dict[tuple[int, int], np.ndarray] = {}
+        #: Frame index -> ``(gain, offset)`` applied by :meth:`get`.
+        self.brightness: dict[int, tuple[float, float]] = {}
         for i in frames:
             rgb = bundle.image(i)
             s = rgb.astype(np.uint16).sum(axis=2, dtype=np.uint16)
@@ -97,11 +100,22 @@ class FrameCache:
             if bar is not None:
                 bar.update(1)
 
-    def get(self, i: int, level: int) -> np.ndarray:
+    def raw(self, i: int, level: int) -> np.ndarray:
+        """Frame ``i``'s grey image at ``level``, (h, w) float32, as recorded."""
         a = self.store[(i, level)]
         if level == 0:
             return a.astype(np.float32) * np.float32(1.0 / (3 * 255.0))
         return a
+
+    def get(self, i: int, level: int) -> np.ndarray:
+        """Frame ``i``'s grey image at ``level`` with its brightness correction
+        ``gain * I + offset`` (:mod:`~.brightness`; none until estimated)."""
+        gain, offset = self.brightness.get(i, (1.0, 0.0))
+        if gain == 1.0 and offset == 0.0:
+            return self.raw(i, level)
+        a = self.store[(i, level)]
+        scale = np.float32(gain / (3 * 255.0) if level == 0 else gain)
+        return a.astype(np.float32) * scale + np.float32(offset)
 
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self.store.values())
@@ -510,6 +524,33 @@ def _search(run: _Run) -> float:
     return float(acc.mean())
 
 
+def _brightness(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray) -> None:
+    """Per-frame gain (and offset) of ``brightness`` from the frames'
+    warped samples at depth ``z`` and the problem's poses; every later
+    ``get_image`` of the cache applies them."""
+    if run.cfg.brightness == "none":
+        return
+    t0 = time.perf_counter()
+    est = brightness.estimate_brightness(problem, z, functools.partial(run.cache.raw, level=lv),
+                                         run.cfg.brightness)
+    run.cache.brightness.update(est)
+    gains = np.array([a for a, _ in est.values()]) if est else np.ones(1)
+    run.timings["brightness_seconds"] = (run.timings.get("brightness_seconds", 0.0)
+                                         + time.perf_counter() - t0)
+    run.timings["brightness_gain_range"] = [float(gains.min()), float(gains.max())]
+
+
+def _initial_brightness(run: _Run) -> None:
+    """The first brightness estimate, before the plane sweep: on the pose level
+    (the finest of at most ``pose_max_level_pixels``), at the LiDAR depth and the
+    stored poses (a pixel or so off, which moment matching tolerates)."""
+    if run.cfg.brightness == "none":
+        return
+    lv = _pose_level(run.plan.shapes, run.cfg)
+    z_lidar = run.z_lidar(lv)
+    _brightness(run, run.problem(lv, z_lidar), lv, z_lidar)
+
+
 def _level_weights(cfg: ClassicConfig, problem: LevelProblem) -> LevelWeights:
     wx, wy = edge_weights(problem.I_ref, cfg.smooth_edge_tau, cfg.smooth_min_weight)
     return LevelWeights(
@@ -658,6 +699,11 @@ def _level_loop(run: _Run):
             problem.frames = run.poses.geometries(plan.qry, lv)
             problem._rays.clear()
         if run.pose_level(lv):
+            # with this level's depth the warp registers to a fraction of a pixel
+            # (the first estimate was at the LiDAR depth); the pose rounds' depth
+            # refits then see the new gains (estimates after the rounds were
+            # measured not to move toward the true gains, relief 480x360)
+            _brightness(run, problem, lv, state.depth())
             # the depth under the stored poses shows their path scale against the
             # LiDAR; then alternate per-frame poses, depth, and the gauge
             state = _gauge(run, problem, lv, state)
@@ -850,6 +896,7 @@ def refine_classic(bundle: Bundle, request: RefineRequest | None = None) -> Dept
     # resolution tabletop 6.88 -> 7.27 mm), so it sees a global shutter; the sweep
     # repeated at the pose level (pose_research) uses the model if it was kept
     rolling, run.poses.rolling = run.poses.rolling, None
+    _initial_brightness(run)
     accepted = _search(run)
     run.poses.rolling = rolling
     state, logs = _level_loop(run)

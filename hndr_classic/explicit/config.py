@@ -209,6 +209,17 @@ class ClassicConfig:
         restart the depth from its winners where it accepts one: the first sweep
         ran under the stored poses, whose per-frame error misregisters its frames
         at depth edges (at 960x720, 0.15 mm is ~0.25 px).
+    brightness : str
+        ``"affine"``: a brightness gain and offset per query frame (exposure,
+        sensor gain, light flicker; black level or flare), matching the mean and
+        standard deviation of the frame's warped samples to the reference's;
+        ``"gain"``: a gain only, the ratio of the means (the physical model of an
+        exposure change; measured alike on bundles with one exposure);
+        ``"none"``: frames are compared as recorded (the paper's
+        brightness constancy). Estimated before the plane sweep (at the LiDAR
+        depth and the stored poses) and, with ``refine_poses``, again at the
+        pose level after its first depth solve
+        (:mod:`~hndr_classic.explicit.brightness`).
     lidar_scale_sigma : float
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
@@ -360,6 +371,7 @@ class ClassicConfig:
     pose_rounds: int = 2
     pose_blur_px: float = 2.0
     pose_research: bool = True
+    brightness: str = "affine"
     lidar_scale_sigma: float = 0.01
     pose_gauge: str = "scale_gamma"
     uncertainty: bool = True
@@ -396,6 +408,7 @@ _CHOICES = {
     "velocity_source": ("refined", "stored"),
     "pose_gauge": ("scale", "scale_gamma"),
     "rolling_shutter_decision": ("after_pose_round", "coarse"),
+    "brightness": ("affine", "gain", "none"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",

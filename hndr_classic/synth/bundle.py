@@ -51,6 +51,7 @@ from hndr_classic.synth.shake import (
 _STREAM_WORLD, _STREAM_SHAKE, _STREAM_POSE_NOISE = 1, 2, 3
 _STREAM_LIDAR_BIAS, _STREAM_IMAGE_NOISE, _STREAM_LIDAR_NOISE = 4, 5, 6
 _STREAM_POSE_SCALE, _STREAM_POSE_DRIFT = 7, 8
+_STREAM_EXPOSURE = 9
 
 
 def _rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
@@ -227,6 +228,16 @@ def render_true_view(plan: BundlePlan, i: int) -> View:
     return View(rgb, depth)
 
 
+def exposure_gains(config: SynthConfig) -> np.ndarray:
+    """The brightness gain of every frame, (num_frames,) float64; all 1 without
+    ``exposure_jitter_pct``. Frame 0 has its own draw, as every frame."""
+    n = config.num_frames
+    if config.exposure_jitter_pct <= 0:
+        return np.ones(n)
+    g = 1.0 + 0.01 * config.exposure_jitter_pct * _rng(config.seed, _STREAM_EXPOSURE).standard_normal(n)
+    return np.clip(g, 0.05, None)
+
+
 def _to_uint8(rgb: np.ndarray, rng: np.random.Generator, sigma_dn: float) -> np.ndarray:
     noisy = rgb + rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(sigma_dn)
     return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
@@ -249,7 +260,10 @@ def make_frame(plan: BundlePlan, i: int, view: View, bias: np.ndarray) -> Frame:
     frame : Frame
     """
     cfg = plan.config
-    image = _to_uint8(view.rgb, _rng(cfg.seed, _STREAM_IMAGE_NOISE, i), cfg.image_noise_dn)
+    rgb = view.rgb
+    if cfg.exposure_jitter_pct > 0:
+        rgb = rgb * np.float32(exposure_gains(cfg)[i])
+    image = _to_uint8(rgb, _rng(cfg.seed, _STREAM_IMAGE_NOISE, i), cfg.image_noise_dn)
     lidar, conf = simulate_lidar(view.depth, bias, _rng(cfg.seed, _STREAM_LIDAR_NOISE, i),
                                  cfg.lidar_blur_px, cfg.lidar_noise_mm * 1e-3)
     return Frame(image=image, depth=lidar, conf=conf, info=frame_info(plan, i))

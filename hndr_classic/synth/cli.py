@@ -58,11 +58,15 @@ def register(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--pose-drift-deg", type=float, default=d.pose_drift_deg,
                    help="per-axis orientation drift after 2 s (degrees, default %(default)s)")
     c = p.add_argument_group(
-        "hand motion and shutter",
-        "defaults: the Brownian shake and a global shutter (docs/synthetic-bundles.md)")
+        "hand motion, shutter and exposure",
+        "defaults: the Brownian shake, a global shutter and one exposure for all frames "
+        "(docs/synthetic-bundles.md)")
     c.add_argument("--motion", choices=("brownian", "smooth"), default="brownian",
                    help="hand-motion model: brownian per-frame steps, or smooth drift "
                         "plus 8-12 Hz tremor (default %(default)s)")
+    c.add_argument("--exposure-jitter-pct", type=float, default=d.exposure_jitter_pct,
+                   help="std of a per-frame brightness gain, frame 0 included (%%; auto-"
+                        "exposure, gain steps or light flicker; default %(default)s)")
     c.add_argument("--readout-ms", type=float, default=0.0,
                    help="rolling-shutter readout time, first line to last (ms; 0 = global "
                         "shutter, the default; iPhone-class sensors: 10-30)")
@@ -85,7 +89,7 @@ def _defaults():
     t = TrackingError()
     return argparse.Namespace(pose_noise_mm=t.noise_mm, pose_noise_deg=t.noise_deg,
                               pose_scale_pct=t.scale_pct, pose_drift_mm=t.drift_mm,
-                              pose_drift_deg=t.drift_deg)
+                              pose_drift_deg=t.drift_deg, exposure_jitter_pct=0.0)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -124,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         readout_axis=args.readout_axis,
         pose_line=args.pose_line,
         readout_band_px=args.readout_band_px,
+        exposure_jitter_pct=args.exposure_jitter_pct,
     )
     if args.exact_poses:
         config = config.with_exact_poses()
@@ -147,6 +152,12 @@ def run(args: argparse.Namespace) -> int:
                    f"pose at the {config.pose_line} line)" if config.readout_ms > 0
                    else "global shutter")
         print(f"motion: {config.motion}, {shutter}")
+        if config.exposure_jitter_pct > 0:
+            from hndr_classic.synth.bundle import exposure_gains
+
+            g = exposure_gains(config)
+            print(f"exposure: per-frame gain {g.min():.3f}-{g.max():.3f} "
+                  f"({config.exposure_jitter_pct:g} % jitter)")
         if not config.tracking.is_exact:
             err = relative_pose_errors(relative_poses(b.T_cam_from_world),
                                        relative_poses(b.gt_T_cam_from_world))

@@ -56,6 +56,12 @@ class SynthConfig:
         Median, over seeds, of the maximum rotation from frame 0 over 2 s.
     image_noise_dn : float
         Standard deviation of the Gaussian sensor noise in 8-bit digital numbers.
+    exposure_jitter_pct : float
+        Standard deviation of a per-frame brightness gain (percent; frame 0
+        included, one draw per frame), applied to the noise-free image before the
+        sensor noise: auto-exposure or gain steps, or light flicker against the
+        frame rate. 0 (the default) renders every frame at one exposure;
+        :func:`~hndr_classic.synth.bundle.exposure_gains` gives the gains drawn.
     lidar_blur_px : float
         Gaussian blur sigma of the phone depth, in depth-map pixels.
     lidar_noise_mm : float
@@ -91,6 +97,7 @@ class SynthConfig:
     shake_baseline_mm: float = 6.0
     tremor_deg: float = 0.3
     image_noise_dn: float = 1.5
+    exposure_jitter_pct: float = 0.0
     lidar_blur_px: float = 3.0
     lidar_noise_mm: float = 1.0
     lidar_bias_mm: float = 3.0
@@ -124,7 +131,7 @@ class SynthConfig:
             "pose_noise_mm", "pose_noise_deg", "pose_scale_pct", "pose_drift_mm",
             "pose_drift_deg", "shake_baseline_mm", "tremor_deg",
             "image_noise_dn", "lidar_blur_px", "lidar_noise_mm", "lidar_bias_mm",
-            "readout_ms",
+            "readout_ms", "exposure_jitter_pct",
         ):
             value = getattr(self, name)
             try:

@@ -13,6 +13,7 @@ configuration-free ``zavg`` baseline only takes part in the frame ablation.
 ``patch``     photometric patch size K in {1, 5, 11, 21}
 ``presets``   the neural solver's ``official`` (public code), ``paper`` (text), ``quick``
 ``poses``     stored poses vs learned pose corrections (``refine_poses``)
+``brightness`` per-frame brightness gain and offset vs brightness constancy (classic)
 ============  =====================================================================
 """
 
@@ -105,6 +106,17 @@ ABLATIONS: dict[str, Ablation] = {
             expectation="With tracking error, refined (classic) or learned (neural) pose "
                         "corrections should lower the ground-truth error; with exact poses "
                         "they should change little.",
+        ),
+        Ablation(
+            "brightness", "Per-frame brightness vs brightness constancy",
+            # the explicit solver's `brightness` model; the MLP has none and is
+            # reported as not supported
+            (Variant("brightness constancy", overrides=(("brightness", "none"),)),
+             Variant("per-frame gain and offset", overrides=(("brightness", "affine"),))),
+            uses_config=True,
+            expectation="Frames at one exposure: the two should agree to a percent or so; "
+                        "frames whose exposure differs (auto-exposure, flicker) break "
+                        "brightness constancy's pose steps (docs/explicit-solver.md).",
         ),
     ]
 }

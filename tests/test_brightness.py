@@ -150,3 +150,21 @@ def test_solver_with_exposure_jitter_matches_one_exposure(tmp_path):
     print({"clean": m_clean, "affine": m_aff, "none": m_none})
     assert m_aff < 1.05 * m_clean
     assert m_none > 2.0 * m_aff
+
+
+def test_brightness_ablation_switches_the_model_both_ways():
+    from compare.ablations import ABLATIONS, parse_ablations
+    from hndr_classic.errors import ConfigError
+    from hndr_classic.explicit.config import load_config
+    from hndr_neural.config import load_config as neural_config
+
+    assert parse_ablations(["poses,brightness"]) == ["poses", "brightness"]
+    v = {x.label: dict(x.overrides) for x in ABLATIONS["brightness"].variants}
+    assert v == {"brightness constancy": {"brightness": "none"},
+                 "per-frame gain and offset": {"brightness": "affine"}}
+    assert load_config().brightness == "affine"
+    assert load_config(overrides=v["brightness constancy"]).brightness == "none"
+    with pytest.raises(ConfigError, match="brightness"):   # harness: "not supported"
+        neural_config("quick", None, v["brightness constancy"])
+    with pytest.raises(ConfigError, match="brightness"):
+        load_config(overrides={"brightness": "gamma"})

@@ -168,3 +168,36 @@ def test_brightness_ablation_switches_the_model_both_ways():
         neural_config("quick", None, v["brightness constancy"])
     with pytest.raises(ConfigError, match="brightness"):
         load_config(overrides={"brightness": "gamma"})
+
+
+def test_progress_bar_total_counts_the_frame_visits(jittered, monkeypatch):
+    """The classic progress bar's total is the run's frame visits (brightness passes,
+    the repeated sweep's refit included): it neither overshoots nor stops far short
+    (levels that converge early visit a few frames less)."""
+    import tqdm.auto
+
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.result import RefineRequest
+
+    bars = []
+
+    class Recorder:
+        def __init__(self, *args, total=None, **kwargs):
+            self.total, self.n = total, 0
+            bars.append(self)
+
+        def update(self, k=1):
+            self.n += k
+
+        def set_postfix_str(self, *args, **kwargs):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(tqdm.auto, "tqdm", Recorder)
+    b, _ = jittered
+    refine_classic(b, RefineRequest(progress=False, overrides={"uncertainty": False}))
+    bar = bars[0]
+    assert bar.total > 0
+    assert 0.97 * bar.total <= bar.n <= bar.total

@@ -299,10 +299,23 @@ def _total_work(plan: _Plan) -> int:
         if cfg.refine_poses and lv == _pose_level(plan.shapes, cfg):
             total += cfg.pose_rounds * (cfg.pose_iterations + 1 + cfg.pose_refit_iterations
                                         + 1) * len(plan.level_idx[lv])
+    pose_lv = _pose_level(plan.shapes, cfg)
     if cfg.search and cfg.use_offsets:
         searches = 2 if (cfg.refine_poses and cfg.pose_research) else 1
         total += searches * (cfg.search_candidates + 1) * min(cfg.search_frames, len(plan.qry))
+        if searches == 2 and _search_level(plan) == pose_lv:
+            # the repeated sweep's winners are refitted on the pose level itself
+            total += (cfg.pose_refit_iterations + 1) * len(plan.level_idx[pose_lv])
+    if cfg.brightness != "none":   # one pass before the sweep, one after the first solve
+        total += (2 if cfg.refine_poses else 1) * len(plan.level_idx[pose_lv])
     return total
+
+
+def _search_level(plan: _Plan) -> int:
+    """The plane sweep's level: the finest at most ``search_max_width`` wide (the
+    parallax of a depth edge is largest there), else the coarsest."""
+    fits = [lv for lv, s in enumerate(plan.shapes) if s[1] <= plan.cfg.search_max_width]
+    return fits[0] if fits else len(plan.shapes) - 1
 
 
 def _load(bundle: Bundle, plan: _Plan, request: RefineRequest) -> _Run:
@@ -493,8 +506,7 @@ def _search(run: _Run) -> float:
     # the parallax of a depth edge is largest there, and the coarse levels
     # then start from a baseline whose edges are already sharp
     t0 = time.perf_counter()
-    fits = [lv for lv, s in enumerate(plan.shapes) if s[1] <= cfg.search_max_width]
-    search_lv = fits[0] if fits else len(plan.shapes) - 1
+    search_lv = _search_level(plan)
     s = plan.shapes[search_lv]
     run.bar.set_postfix_str(f"level {search_lv} depth search")
     z_lidar = run.z_lidar(search_lv)
@@ -534,6 +546,7 @@ def _brightness(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray) -> Non
     est = brightness.estimate_brightness(problem, z, functools.partial(run.cache.raw, level=lv),
                                          run.cfg.brightness)
     run.cache.brightness.update(est)
+    run.bar.update(len(problem.frames))
     gains = np.array([a for a, _ in est.values()]) if est else np.ones(1)
     run.timings["brightness_seconds"] = (run.timings.get("brightness_seconds", 0.0)
                                          + time.perf_counter() - t0)

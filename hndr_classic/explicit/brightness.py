@@ -76,33 +76,6 @@ def _moments(ref: np.ndarray, qry: np.ndarray, model: str) -> tuple[float, float
     return gain, float(ref.mean()) - gain * float(qry.mean())
 
 
-def _trimmed_fit(ref: np.ndarray, qry: np.ndarray, model: str, trim_sigmas: float,
-                 iterations: int) -> tuple[float, float, np.ndarray] | None:
-    """:func:`match_moments` with the samples it kept (None: no fit)."""
-    if model not in MODELS:
-        raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {model!r}")
-    ref = np.asarray(ref, np.float64).ravel()
-    qry = np.asarray(qry, np.float64).ravel()
-    if ref.shape != qry.shape:
-        raise ValueError(f"ref and qry must have the same length, got {ref.size} and {qry.size}")
-    finite = np.isfinite(ref) & np.isfinite(qry)
-    keep = finite
-    for it in range(iterations + 1):
-        fit = _moments(ref[keep], qry[keep], model)
-        if fit is None:
-            return None
-        gain, offset = fit
-        if it == iterations:
-            break
-        res = gain * qry + offset - ref
-        med = float(np.median(res[keep]))
-        s = 1.4826 * float(np.median(np.abs(res[keep] - med)))
-        if not s > 0:
-            break
-        keep = finite & (np.abs(res - med) <= trim_sigmas * s)
-    return gain, offset, keep
-
-
 def match_moments(ref: np.ndarray, qry: np.ndarray, model: str = "affine",
                   trim_sigmas: float = 3.5, iterations: int = 2) -> tuple[float, float]:
     """Gain and offset with ``ref ~ gain * qry + offset`` for paired samples, by
@@ -128,8 +101,29 @@ def match_moments(ref: np.ndarray, qry: np.ndarray, model: str = "affine",
         :data:`MIN_PIXELS`; no contrast for ``"affine"``, a mean near 0 for
         ``"gain"``).
     """
-    fit = _trimmed_fit(ref, qry, model, trim_sigmas, iterations)
-    return (1.0, 0.0) if fit is None else (fit[0], fit[1])
+    if model not in MODELS:
+        raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {model!r}")
+    ref = np.asarray(ref, np.float64).ravel()
+    qry = np.asarray(qry, np.float64).ravel()
+    if ref.shape != qry.shape:
+        raise ValueError(f"ref and qry must have the same length, got {ref.size} and {qry.size}")
+    finite = np.isfinite(ref) & np.isfinite(qry)
+    keep = finite
+    gain, offset = 1.0, 0.0
+    for it in range(iterations + 1):
+        fit = _moments(ref[keep], qry[keep], model)
+        if fit is None:
+            return 1.0, 0.0
+        gain, offset = fit
+        if it == iterations:
+            break
+        res = gain * qry + offset - ref
+        med = float(np.median(res[keep]))
+        s = 1.4826 * float(np.median(np.abs(res[keep] - med)))
+        if not s > 0:
+            break
+        keep = finite & (np.abs(res - med) <= trim_sigmas * s)
+    return gain, offset
 
 
 def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:

@@ -201,3 +201,12 @@ def test_progress_bar_total_counts_the_frame_visits(jittered, monkeypatch):
     bar = bars[0]
     assert bar.total > 0
     assert 0.97 * bar.total <= bar.n <= bar.total
+
+
+def test_refine_tells_the_user_when_exposures_differ():
+    from compare.commands.bundle_tools import brightness_note
+
+    assert brightness_note({}) is None
+    assert brightness_note({"brightness_gain_range": [0.999, 1.002]}) is None
+    note = brightness_note({"brightness_gain_range": [0.9592, 1.0665]})
+    assert note is not None and "0.959-1.067" in note and "brightness" in note

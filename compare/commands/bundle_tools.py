@@ -198,7 +198,22 @@ def _cmd_refine(args) -> int:
         save_depth_pngs(args.save_png, result.depth, result.confidence, bundle.K[0],
                         prefix=f"{result.method}_")
     print(f"{result.method}: wrote {args.out} ({result.runtime_s:.2f} s)", file=sys.stderr)
+    note = brightness_note(result.extras)
+    if note:
+        print(f"{result.method}: {note}", file=sys.stderr)
     return 0
+
+
+def brightness_note(extras: dict | None, tolerance: float = 0.005) -> str | None:
+    """A line for the user when the explicit solver's per-frame brightness gains
+    (``extras["brightness_gain_range"]``) differ from 1 by more than ``tolerance``
+    (the estimate's own error is ~0.1 %): the frames were not at one exposure."""
+    rng = (extras or {}).get("brightness_gain_range")
+    if not rng or max(abs(float(rng[0]) - 1.0), abs(float(rng[1]) - 1.0)) <= tolerance:
+        return None
+    return (f"frame brightness corrected by gains {float(rng[0]):.3f}-{float(rng[1]):.3f} "
+            "(the frames' exposure differs; config brightness = \"none\" compares them "
+            "as recorded)")
 
 
 def register(sub) -> None:

@@ -43,6 +43,7 @@ from hndr_classic.explicit.solver import (
     solve_level,
 )
 from hndr_classic.geometry.camera import scale_intrinsics
+from hndr_classic.geometry.sampling import gaussian_blur
 from hndr_classic.lidar import edge_blur_sigma_px, select_frames, upsample_depth, z_avg_lowres
 from hndr_classic.result import DepthResult, RefineRequest
 
@@ -407,13 +408,9 @@ def _pose_problem(problem: LevelProblem, blur_px: float) -> LevelProblem:
 
     if blur_px <= 0:
         return problem
-
-    def blur(im):
-        return cv2.GaussianBlur(im, (0, 0), blur_px, borderType=cv2.BORDER_REFLECT)
-
     get = problem.get_image
-    return dataclasses.replace(problem, I_ref=blur(problem.I_ref),
-                               get_image=lambda i: blur(get(i)), s2=None)
+    return dataclasses.replace(problem, I_ref=gaussian_blur(problem.I_ref, blur_px),
+                               get_image=lambda i: gaussian_blur(get(i), blur_px), s2=None)
 
 
 def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indices) -> None:

@@ -46,6 +46,8 @@ import warnings
 
 import numpy as np
 
+from hndr_classic.geometry.sampling import gaussian_blur
+
 #: The brightness models (``ClassicConfig.brightness`` adds ``"none"``).
 MODELS = ("gain", "affine")
 
@@ -126,14 +128,6 @@ def match_moments(ref: np.ndarray, qry: np.ndarray, model: str = "affine",
     return gain, offset
 
 
-def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
-    import cv2
-
-    if sigma_px <= 0:
-        return image
-    return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
-
-
 def warp_inside(problem, fg, z: np.ndarray, query_shape: tuple[int, int]
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the reference pixels land in a query frame, and which land inside.
@@ -155,14 +149,13 @@ def warp_inside(problem, fg, z: np.ndarray, query_shape: tuple[int, int]
     inside : (H, W) bool array
         In front of the camera, finite, within ``[0, Wq-1] x [0, Hq-1]``, in the mask.
     """
+    from hndr_classic.explicit.model import in_query
+
     z = np.asarray(z, np.float32)
     if z.shape != problem.shape:
         raise ValueError(f"z must have the level's shape {problem.shape}, got {z.shape}")
     uq, vq, _, _, front = fg.warp(z, problem.rays(fg))
-    Hq, Wq = query_shape
-    m = front & np.isfinite(uq) & np.isfinite(vq) & problem.mask
-    m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
-    return uq, vq, m
+    return uq, vq, in_query(uq, vq, front, query_shape) & problem.mask
 
 
 def frame_brightness(problem, fg, z: np.ndarray, image: np.ndarray, model: str = "affine",
@@ -199,8 +192,8 @@ def frame_brightness(problem, fg, z: np.ndarray, image: np.ndarray, model: str =
     sub = (slice(None, None, stride), slice(None, None, stride))
     uq, vq, m = uq[sub], vq[sub], m[sub]
     if ref_blurred is None:
-        ref_blurred = _blur(problem.I_ref, BLUR_PX)
-    val = sample(_blur(image, BLUR_PX), np.where(m, uq, 0).astype(np.float32),
+        ref_blurred = gaussian_blur(problem.I_ref, BLUR_PX)
+    val = sample(gaussian_blur(image, BLUR_PX), np.where(m, uq, 0).astype(np.float32),
                  np.where(m, vq, 0).astype(np.float32), problem.exact_sampling)
     return match_moments(ref_blurred[sub][m], val[m], model)
 
@@ -230,7 +223,7 @@ def estimate_brightness(problem, z: np.ndarray, raw_image, model: str = "affine"
     if model not in MODELS:
         raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {model!r}")
     out: dict[int, tuple[float, float]] = {}
-    ref_blurred = _blur(problem.I_ref, BLUR_PX)
+    ref_blurred = gaussian_blur(problem.I_ref, BLUR_PX)
     for fg in problem.frames:
         out[fg.index] = frame_brightness(problem, fg, z, raw_image(fg.index), model, ref_blurred)
     worst = max((abs(a - 1.0) for a, _ in out.values()), default=0.0)

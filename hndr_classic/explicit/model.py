@@ -132,6 +132,16 @@ def remap_grad(image: np.ndarray, uq: np.ndarray, vq: np.ndarray):
     return val, gu, gv
 
 
+def in_query(uq: np.ndarray, vq: np.ndarray, front: np.ndarray,
+             query_shape: tuple[int, int]) -> np.ndarray:
+    """Reference pixels whose warp lands inside the query image, (H, W) bool: in
+    front of the camera, finite, within ``[0, Wq-1] x [0, Hq-1]``."""
+    Hq, Wq = query_shape
+    m = front & np.isfinite(uq) & np.isfinite(vq)
+    m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+    return m
+
+
 def sample(image: np.ndarray, uq: np.ndarray, vq: np.ndarray, exact: bool) -> np.ndarray:
     """Bilinear sample: exact, or ``cv2.remap`` (fast; see :func:`remap_grad`)."""
     if exact:
@@ -326,9 +336,7 @@ class LevelProblem:
         gu, gv : (H, W) float32   ``dI_q/du``, ``dI_q/dv`` of the interpolant at ``x_q``
         mf : (H, W) float32   1 where ``x_q`` is finite and inside the query image
         """
-        Hq, Wq = img.shape
-        m = front & np.isfinite(uq) & np.isfinite(vq)
-        m &= (uq >= 0) & (uq <= Wq - 1) & (vq >= 0) & (vq <= Hq - 1)
+        m = in_query(uq, vq, front, img.shape)
         if self.exact_sampling:
             val, gu, gv = bilinear_exact_grad(img, uq, vq)
         else:

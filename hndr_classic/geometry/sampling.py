@@ -298,6 +298,24 @@ def gaussian_filter_image(image: np.ndarray, patch_size: int = 11, sigma: float 
     )
 
 
+def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur of standard deviation ``sigma_px`` pixels, mirrored border.
+
+    Parameters
+    ----------
+    image : (H, W) float32 array
+    sigma_px : float
+        ``<= 0`` returns ``image`` itself.
+
+    Returns
+    -------
+    blurred : (H, W) float32 array
+    """
+    if sigma_px <= 0:
+        return image
+    return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
 def image_gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Central-difference image gradients in pixel units.
 

@@ -81,6 +81,8 @@ class BundlePlan:
         The true camera path relative to frame 0 (continuous time).
     T_ref_from_world : (4, 4) float64 array
         Frame 0's true pose (the trajectory's origin).
+    exposure_gains : (N,) float64 array
+        Brightness gain of every frame (:func:`exposure_gains`; all 1 by default).
     """
 
     config: SynthConfig
@@ -92,6 +94,7 @@ class BundlePlan:
     T_scene_from_world: np.ndarray
     trajectory: Trajectory | None = None
     T_ref_from_world: np.ndarray | None = None
+    exposure_gains: np.ndarray | None = None
 
     def T_cam_from_scene(self, i: int) -> np.ndarray:
         """True pose of frame ``i`` relative to the scene frame, (4, 4)."""
@@ -148,7 +151,7 @@ def plan_bundle(config: SynthConfig) -> BundlePlan:
         T_true, config.tracking, _rng(config.seed, _STREAM_POSE_SCALE),
         _rng(config.seed, _STREAM_POSE_DRIFT), _rng(config.seed, _STREAM_POSE_NOISE))
     return BundlePlan(config, (H, W), K_land, K, T_true, T_stored, T_scene_from_world,
-                      traj, T_ref_from_world)
+                      traj, T_ref_from_world, exposure_gains(config))
 
 
 def frame_info(plan: BundlePlan, i: int) -> dict:
@@ -261,8 +264,8 @@ def make_frame(plan: BundlePlan, i: int, view: View, bias: np.ndarray) -> Frame:
     """
     cfg = plan.config
     rgb = view.rgb
-    if cfg.exposure_jitter_pct > 0:
-        rgb = rgb * np.float32(exposure_gains(cfg)[i])
+    if plan.exposure_gains is not None and plan.exposure_gains[i] != 1.0:
+        rgb = rgb * np.float32(plan.exposure_gains[i])
     image = _to_uint8(rgb, _rng(cfg.seed, _STREAM_IMAGE_NOISE, i), cfg.image_noise_dn)
     lidar, conf = simulate_lidar(view.depth, bias, _rng(cfg.seed, _STREAM_LIDAR_NOISE, i),
                                  cfg.lidar_blur_px, cfg.lidar_noise_mm * 1e-3)

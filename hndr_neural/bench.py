@@ -169,13 +169,16 @@ def compare_presets(presets: list[str], bundle: str | None = None, frames: int =
     in CPU seconds of this process (``time.process_time``, so a busy machine's
     other jobs count less than in wall time), on the same 480x360 bundle. The
     epoch is estimated as ``(frames - 1) * median step + median per-epoch pass``
-    and reported with its ratio to the first preset: the load changes between
-    rounds, not between the presets of a round.
+    and reported with its ratio to the first preset; ``paired_ratio`` is the
+    median over rounds of each round's own ratio (the load changes between
+    rounds, not between the presets of a round), with its interquartile range.
+    The presets' order alternates from round to round.
 
     Returns
     -------
     dict
-        ``presets`` (name -> step_s, epoch_pass_s, epoch_s, ratio), ``frames``,
+        ``presets`` (name -> step_s, epoch_pass_s, epoch_s, ratio, paired_ratio,
+        paired_ratio_iqr), ``frames``,
         ``rounds``, ``steps``, ``clock``.
     """
     import torch
@@ -198,8 +201,11 @@ def compare_presets(presets: list[str], bundle: str | None = None, frames: int =
         nq = next(iter(trainers.values())).data.num_query
         step_t: dict[str, list[float]] = {n: [] for n in presets}
         pass_t: dict[str, list[float]] = {n: [] for n in presets}
-        for _ in range(rounds):
-            for name, tr in trainers.items():
+        for k in range(rounds):
+            # Alternate the order: a preset timed right after another one's steps
+            # starts with that one's memory in the cache.
+            order = list(trainers.items()) if k % 2 == 0 else list(trainers.items())[::-1]
+            for name, tr in order:
                 _sync(tr.device)
                 t0 = clock()
                 time_steps(tr, steps, warmup=0)
@@ -216,12 +222,17 @@ def compare_presets(presets: list[str], bundle: str | None = None, frames: int =
     out: dict = {"frames": frames, "rounds": rounds, "steps": steps, "threads": torch_threads,
                  "clock": "process_time" if device == "cpu" else "perf_counter", "presets": {}}
     first = None
+    per_round = {n: nq * np.asarray(step_t[n]) + np.asarray(pass_t[n]) for n in presets}
     for name in presets:
         st, ps = float(np.median(step_t[name])), float(np.median(pass_t[name]))
         epoch = nq * st + ps
         first = epoch if first is None else first
+        paired = per_round[name] / per_round[presets[0]]
         out["presets"][name] = {"step_s": st, "epoch_pass_s": ps, "epoch_s": epoch,
-                                "ratio": epoch / first}
+                                "ratio": epoch / first,
+                                "paired_ratio": float(np.median(paired)),
+                                "paired_ratio_iqr": [float(q) for q in
+                                                     np.percentile(paired, [25, 75])]}
     return out
 
 
@@ -264,7 +275,8 @@ def main(argv=None) -> int:
             for name, r in cmp["presets"].items():
                 print(f"{name:>10}: step {r['step_s']:.4f} s, per-epoch pass "
                       f"{r['epoch_pass_s']:.4f} s, epoch {r['epoch_s']:.3f} s, "
-                      f"ratio {r['ratio']:.3f}")
+                      f"ratio {r['ratio']:.3f} (paired {r['paired_ratio']:.3f}, "
+                      f"IQR {r['paired_ratio_iqr'][0]:.3f}-{r['paired_ratio_iqr'][1]:.3f})")
         return 0
     res = bench(args.frames, args.steps, args.device, args.threads, args.bundle,
                 full=not args.no_full, recon=not args.no_recon,

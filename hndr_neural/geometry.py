@@ -13,6 +13,8 @@ at pixel centres, OpenCV camera axes, depth = camera z. Functions are dtype-gene
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
@@ -232,12 +234,60 @@ def sample_patches_window(image_flat: torch.Tensor, shape: tuple[int, int], u: t
     M = u.shape[0]
     C = image_flat.shape[1]
     win = image_flat.index_select(0, idx).to(u.dtype).view(M, K + 1, K + 1, C)
-    fu = (uc - u0).view(M, 1, 1, 1)
-    fv = (vc - v0).view(M, 1, 1, 1)
-    # Separable: along u on all K+1 rows, then along v (2 lerps instead of 3).
-    rows = torch.lerp(win[:, :, :-1], win[:, :, 1:], fu)             # (M, K+1, K, C)
-    out = torch.lerp(rows[:, :-1], rows[:, 1:], fv)                  # (M, K, K, C)
+    out = interpolate_window(win, (uc - u0).view(M, 1, 1, 1), (vc - v0).view(M, 1, 1, 1))
     return out.reshape(M, K * K, C), valid
+
+
+class _WindowBilinear(torch.autograd.Function):
+    """:func:`interpolate_window` with its derivatives in ``fu, fv`` written out
+    (the window is data without a gradient): autograd's two lerp backwards
+    allocate four window-sized temporaries, these two; 1.4x faster forward and
+    backward on a CPU (4096 patches of 11 x 11 x 3)."""
+
+    @staticmethod
+    def forward(ctx, win, fu, fv):
+        rows = torch.lerp(win[:, :, :-1], win[:, :, 1:], fu)         # (M, K+1, K, C)
+        out = torch.lerp(rows[:, :-1], rows[:, 1:], fv)              # (M, K, K, C)
+        ctx.save_for_backward(win, rows, fv)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        win, rows, fv = ctx.saved_tensors
+        grad_fu = grad_fv = None
+        if ctx.needs_input_grad[2]:      # d out / d fv = rows[i+1] - rows[i]
+            grad_fv = (grad_out * (rows[:, 1:] - rows[:, :-1])).sum(dim=(1, 2, 3))
+            grad_fv = grad_fv.view_as(fv)
+        if ctx.needs_input_grad[1]:      # d out / d fu = lerp_v of the u-differences
+            du = win[:, :, 1:] - win[:, :, :-1]                      # (M, K+1, K, C)
+            grad_fu = (grad_out * torch.lerp(du[:, :-1], du[:, 1:], fv)).sum(dim=(1, 2, 3))
+            grad_fu = grad_fu.view_as(fv)
+        return None, grad_fu, grad_fv
+
+
+def interpolate_window(win: torch.Tensor, fu: torch.Tensor, fv: torch.Tensor) -> torch.Tensor:
+    """Bilinear ``K x K`` patches from their ``(K+1) x (K+1)`` pixel windows.
+
+    Separable: along ``u`` on all ``K+1`` rows, then along ``v`` (two lerps, not
+    three).
+
+    Parameters
+    ----------
+    win : (M, K+1, K+1, C) tensor
+        Pixel windows; differentiable only through the plain lerp path.
+    fu, fv : (M, 1, 1, 1) tensors
+        Fractional position of every patch (shared by its samples).
+
+    Returns
+    -------
+    patches : (M, K, K, C) tensor
+    """
+    if torch.is_grad_enabled() and not win.requires_grad and (fu.requires_grad
+                                                              or fv.requires_grad):
+        out: torch.Tensor = _WindowBilinear.apply(win, fu, fv)
+        return out
+    rows = torch.lerp(win[:, :, :-1], win[:, :, 1:], fu)
+    return torch.lerp(rows[:, :-1], rows[:, 1:], fv)
 
 
 def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
@@ -299,39 +349,155 @@ def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
     return out, finite
 
 
+class PatchWindow(NamedTuple):
+    """The ``(K+1)^2`` pixel windows of ``M`` patches for zero padding
+    (:func:`zero_padded_window`); one can serve every map of the same shape.
+
+    Attributes
+    ----------
+    shape : (H, W)
+        The maps' shape.
+    patch_size : int
+        ``K``.
+    finite : (M,) bool tensor
+        The centre was finite.
+    uc, vc : (M,) tensors
+        Centres, differentiable; non-finite ones moved far outside (their windows
+        read zeros).
+    u0, v0 : (M,) tensors
+        Integer parts of ``uc, vc`` (no gradient).
+    idx : (M * (K+1)^2,) int64 tensor
+        Flat indices of every window, row-major, all inside the map.
+    edge : (E,) int64 tensor
+        Rows whose window is not entirely inside.
+    inside : (E, (K+1)^2) bool tensor or None
+        For those rows, which window pixels lie inside; ``None`` when ``E = 0``.
+    """
+
+    shape: tuple[int, int]
+    patch_size: int
+    finite: torch.Tensor
+    uc: torch.Tensor
+    vc: torch.Tensor
+    u0: torch.Tensor
+    v0: torch.Tensor
+    idx: torch.Tensor
+    edge: torch.Tensor
+    inside: torch.Tensor | None
+
+
+def zero_padded_window(u: torch.Tensor, v: torch.Tensor, shape: tuple[int, int],
+                       patch_size: int, win_offsets: torch.Tensor | None = None,
+                       ) -> PatchWindow:
+    """The ``(K+1)^2`` pixel window of each patch centred at ``(u, v)``, unclamped,
+    for zero padding.
+
+    Windows entirely inside the map take one base index plus ``win_offsets``
+    (nearly all of them); only the others get per-pixel clipped indices and a mask
+    of the pixels that lie inside.
+
+    Parameters
+    ----------
+    u, v : (M,) tensors
+        Patch centres in pixels of a map of ``shape``.
+    shape : (H, W)
+    patch_size : int
+        ``K``, odd.
+    win_offsets : (``(K+1)**2``,) int64 tensor, optional
+        :func:`window_offsets` for width ``W``.
+
+    Returns
+    -------
+    PatchWindow
+    """
+    H, W = shape
+    K = patch_size
+    r = (K - 1) // 2
+    finite = torch.isfinite(u) & torch.isfinite(v)
+    # Far-away centres only need to land outside the image; clamping keeps the
+    # integer arithmetic bounded without changing which neighbours are inside.
+    far = float(2 * (H + W + K))
+    uc = torch.nan_to_num(u, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    vc = torch.nan_to_num(v, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    with torch.no_grad():
+        u0 = torch.floor(uc)
+        v0 = torch.floor(vc)
+        c0 = u0.long() - r                      # first window column and row
+        r0 = v0.long() - r
+        whole = (c0 >= 0) & (c0 <= W - 1 - K) & (r0 >= 0) & (r0 <= H - 1 - K)
+        base = r0.clamp(0, max(H - 1 - K, 0)) * W + c0.clamp(0, max(W - 1 - K, 0))
+        if win_offsets is None:
+            win_offsets = window_offsets(K, W, u.device)
+        idx = base[:, None] + win_offsets[None, :]                   # (M, (K+1)^2)
+        edge = (~whole).nonzero()[:, 0]
+        inside = None
+        if edge.numel():
+            d = torch.arange(K + 1, device=u.device)
+            cols = c0[edge, None] + d[None, :]                        # (E, K+1)
+            rows = r0[edge, None] + d[None, :]
+            inside = (((rows >= 0) & (rows < H))[:, :, None]
+                      & ((cols >= 0) & (cols < W))[:, None, :]).reshape(len(edge), -1)
+            idx[edge] = (rows.clamp(0, H - 1)[:, :, None] * W
+                         + cols.clamp(0, W - 1)[:, None, :]).reshape(len(edge), -1)
+    return PatchWindow((H, W), K, finite, uc, vc, u0, v0, idx.reshape(-1), edge, inside)
+
+
 def sample_patches_zero_padded(image_flat: torch.Tensor, shape: tuple[int, int],
                                u: torch.Tensor, v: torch.Tensor, patch_size: int,
                                win_offsets: torch.Tensor | None = None,
+                               window: PatchWindow | None = None,
                                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`sample_patches_window_zero`, fast: patches entirely inside the image
-    (nearly all of them) take the unmasked :func:`sample_patches_window` path,
-    which gives the same values there; only the others are masked.
+    """:func:`sample_patches_window_zero`, fast: one window gather for all
+    patches; only the windows that cross the border are masked (in the gathered
+    pixels, which carry no gradient to ``u, v``), so nothing is written into the
+    differentiable output.
+
+    Parameters
+    ----------
+    image_flat : (H*W, C) tensor
+    shape : (H, W)
+    u, v : (M,) tensors
+        Patch centres; non-finite centres give all-zero patches.
+    patch_size : int
+    win_offsets : (``(K+1)**2``,) int64 tensor, optional
+        :func:`window_offsets` for this image width.
+    window : PatchWindow, optional
+        :func:`zero_padded_window` of these centres, already computed for another
+        map of this shape (``u, v``, ``win_offsets`` are then not read).
 
     Returns
     -------
     patches : (M, K*K, C) tensor
+        Row-major, differentiable in ``u, v`` and a float ``image_flat``.
     finite : (M,) bool tensor
     """
-    out, inside = sample_patches_window(image_flat, shape, u, v, patch_size, win_offsets)
-    finite = torch.isfinite(u) & torch.isfinite(v)
-    edge = (~inside).nonzero()[:, 0]
-    if edge.numel():
-        sub, _ = sample_patches_window_zero(image_flat, shape, u[edge], v[edge], patch_size)
-        out[edge] = sub   # in place: lerp's backward does not need its output
-    return out, finite
+    K = patch_size
+    if window is None:
+        window = zero_padded_window(u, v, shape, K, win_offsets)
+    _check_window(window, shape, K)
+    finite, uc, vc, u0, v0, idx, edge, inside = window[2:]
+    M = uc.shape[0]
+    C = image_flat.shape[1]
+    win = image_flat.index_select(0, idx).to(uc.dtype).view(M, K + 1, K + 1, C)
+    if inside is not None:
+        win[edge] = win[edge] * inside.view(-1, K + 1, K + 1, 1).to(uc.dtype)
+    out = interpolate_window(win, (uc - u0).view(M, 1, 1, 1), (vc - v0).view(M, 1, 1, 1))
+    return out.reshape(M, K * K, C), finite
 
 
 def gaussian_patch_mean(map_flat: torch.Tensor, shape: tuple[int, int], u: torch.Tensor,
                         v: torch.Tensor, g1: torch.Tensor, zero_pad: bool = True,
-                        ) -> torch.Tensor:
+                        window: PatchWindow | None = None) -> torch.Tensor:
     """``mean_k(g_k * M(x + o_k))`` over the ``K x K`` bilinear patch of a 1-channel
     map with the separable weights ``g_k = g1[dy] g1[dx]`` (the public code's
     confidence sample).
 
     All samples of a patch share their sub-pixel phase, so the weighted sum of the
-    patch's bilinear samples is ``a^T W b`` over the ``(K+1)^2`` pixel window ``W``
-    with ``a_i = g1[i] (1 - fv) + g1[i-1] fv`` (likewise ``b`` with ``fu``): one
-    window gather and no per-sample interpolation.
+    patch's bilinear samples is ``sum_ij a_i b_j W_ij`` over the ``(K+1)^2`` pixel
+    window ``W`` with ``a_i = g1[i] (1 - fv) + g1[i-1] fv`` (likewise ``b`` with
+    ``fu``): one window gather and no per-sample interpolation. Written as an
+    elementwise product and sum: ``einsum`` runs it as batched 12 x 12 matrix
+    products, 1.5x slower on a CPU.
 
     Parameters
     ----------
@@ -343,30 +509,42 @@ def gaussian_patch_mean(map_flat: torch.Tensor, shape: tuple[int, int], u: torch
     zero_pad : bool
         Patches not entirely inside read zeros outside (``grid_sample`` zero padding);
         otherwise they are computed from a clamped window (callers drop them).
+    window : PatchWindow, optional
+        With ``zero_pad``: :func:`zero_padded_window` of these centres for a map of
+        this shape, e.g. the one an image patch sampler already used.
 
     Returns
     -------
     mean : (M,) tensor
     """
     K = g1.shape[0]
-    valid, uc, vc, u0, v0, idx = _clamped_window(u, v, shape, K)
-    M = u.shape[0]
-    win = map_flat.index_select(0, idx).view(M, K + 1, K + 1).to(u.dtype)
-    g = g1.to(u.dtype)
+    edge, inside = None, None
+    if zero_pad:
+        if window is None:
+            window = zero_padded_window(u, v, shape, K)
+        _check_window(window, shape, K)
+        _, uc, vc, u0, v0, idx, edge, inside = window[2:]
+    else:
+        _, uc, vc, u0, v0, idx = _clamped_window(u, v, shape, K)
+    M = uc.shape[0]
+    win = map_flat.index_select(0, idx).view(M, (K + 1) ** 2).to(uc.dtype)
+    g = g1.to(uc.dtype)
     g_lo = torch.cat([g, g.new_zeros(1)])          # g1[i], 0 past the end
     g_hi = torch.cat([g.new_zeros(1), g])          # g1[i-1]
     fu = (uc - u0)[:, None]
     fv = (vc - v0)[:, None]
     b = g_lo * (1 - fu) + g_hi * fu                # (M, K+1)
     a = g_lo * (1 - fv) + g_hi * fv
-    out = torch.einsum("mi,mij,mj->m", a, win, b) / (K * K)
-    if zero_pad:
-        edge = (~valid).nonzero()[:, 0]
-        if edge.numel():
-            sub, _ = sample_patches_window_zero(map_flat[:, None], shape, u[edge], v[edge], K)
-            w2 = (g[:, None] * g[None, :]).reshape(-1)
-            out[edge] = (sub[..., 0] * w2).mean(dim=-1)
-    return out
+    w = (a[:, :, None] * b[:, None, :]).reshape(M, (K + 1) ** 2)
+    if inside is not None:
+        w[edge] = w[edge] * inside.to(w.dtype)   # in place: the product's backward keeps a, b
+    return (win * w).sum(dim=-1) / (K * K)
+
+
+def _check_window(window: PatchWindow, shape: tuple[int, int], patch_size: int) -> None:
+    if tuple(window.shape) != tuple(shape) or window.patch_size != patch_size:
+        raise ValueError(f"window: computed for a {window.shape} map and K = "
+                         f"{window.patch_size}, used for {tuple(shape)} and K = {patch_size}")
 
 
 def unnormalised_gaussian_tensor(patch_size: int, sigma: float | None = None, device=None,

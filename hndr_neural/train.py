@@ -41,6 +41,7 @@ from hndr_classic.progress import progress_bar
 from hndr_neural.config import NeuralConfig
 from hndr_neural.data import FrameData
 from hndr_neural.geometry import (
+    PatchWindow,
     bilinear_sample,
     gaussian_patch_mean,
     image_to_depth_grid,
@@ -53,6 +54,7 @@ from hndr_neural.geometry import (
     unnormalised_gaussian_tensor,
     unproject,
     window_offsets,
+    zero_padded_window,
 )
 from hndr_neural.model import OffsetMLP, initial_confidence, median_filter, normalise_pixels
 from hndr_neural.rolling import line_time, line_to_stored, project_rolling
@@ -109,13 +111,16 @@ class DepthModel(nn.Module):
         H, W = self.confidence.shape
         return int(H), int(W)
 
-    def confidence_at(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def confidence_at(self, u: torch.Tensor, v: torch.Tensor,
+                      window: PatchWindow | None = None) -> torch.Tensor:
         """``relu`` of ``C`` sampled at working-size pixels, (M,).
 
         ``confidence.sample = "point"``: bilinear ``C(x_r)``. ``"patch"`` (the
         public code): ``mean(g * C_patch)`` over the ``K x K`` patch around ``x_r``
         with the unnormalised Gaussian ``g`` (peak 1), zero-padded when
-        ``train.out_of_bounds = "zero"``; relu after the average.
+        ``train.out_of_bounds = "zero"``; relu after the average. ``window``: the
+        :func:`hndr_neural.geometry.zero_padded_window` of ``(u, v)`` (1-D) when the
+        caller has it for a map of ``C``'s shape (the reference image's patch).
         """
         flat = self.confidence.reshape(-1)
         if self.conf_sample == "point":
@@ -124,8 +129,10 @@ class DepthModel(nn.Module):
         K = self.patch_size
         kernel: torch.Tensor = self.conf_kernel  # type: ignore[assignment]
         g1 = kernel.reshape(K, K)[K // 2]                # the separable 1-D factor
+        if window is not None and window.shape != self.conf_shape:
+            window = None
         c = gaussian_patch_mean(flat, self.conf_shape, u.reshape(-1), v.reshape(-1), g1,
-                                self.zero_pad)
+                                self.zero_pad, window=window if self.zero_pad else None)
         return torch.relu(c).reshape(u.shape)
 
     def pose_correction(self, row: int) -> torch.Tensor | None:
@@ -306,6 +313,43 @@ def sample_centres(gen: torch.Generator, num: int, shape: tuple[int, int], margi
     return u, v, jitter
 
 
+class _WeightedSSD(torch.autograd.Function):
+    """:func:`weighted_patch_ssd` with its backward written out: ``2 w_k g d``,
+    one temporary instead of autograd's four (1.5x faster on a CPU)."""
+
+    @staticmethod
+    def forward(ctx, patch_a, patch_b, weights):
+        diff = patch_a - patch_b
+        ctx.save_for_backward(diff, weights)
+        return (diff * diff).sum(dim=-1) @ weights
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        diff, weights = ctx.saved_tensors
+        grad_a = diff * (2.0 * grad_out[:, None, None] * weights[None, :, None])
+        return grad_a, (-grad_a if ctx.needs_input_grad[1] else None), None
+
+
+def weighted_patch_ssd(patch_a: torch.Tensor, patch_b: torch.Tensor,
+                       weights: torch.Tensor) -> torch.Tensor:
+    """``sum_k w_k |a_k - b_k|^2`` of every patch pair, summed over channels.
+
+    Parameters
+    ----------
+    patch_a, patch_b : (M, K*K, C) tensors
+    weights : (K*K,) tensor
+        Constant (no gradient).
+
+    Returns
+    -------
+    ssd : (M,) tensor
+    """
+    if weights.requires_grad:
+        raise ValueError("weights: must be a constant (requires_grad is set)")
+    out: torch.Tensor = _WeightedSSD.apply(patch_a, patch_b, weights)
+    return out
+
+
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
                   win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
@@ -375,7 +419,14 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
             u_r, v_r = project(points_r, K_r)
         z_r = points_r[:, 2]
         K = t.patch_size
-        patch_r, valid_r = sampler(img_r, data.shape, u_r, v_r, K, win_offsets)
+        window_r = None
+        if zero_pad:   # shared by the reference patch and the confidence patch
+            window_r = zero_padded_window(u_r, v_r, data.shape, K, win_offsets)
+            patch_r, valid_r = sample_patches_zero_padded(img_r, data.shape, u_r, v_r, K,
+                                                          window=window_r)
+        else:
+            patch_r, valid_r = sample_patches_window(img_r, data.shape, u_r, v_r, K,
+                                                     win_offsets)
         if t.offset_direction == "ray":
             rays = ray_directions(u_r, v_r, K_up)
         if cfg.model.rgb_source == "query":
@@ -388,7 +439,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         inputs = torch.stack([un, vn, z_r], dim=-1)
     dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None, bands)
     if cfg.model.use_offsets:
-        z_new = torch.clamp(z_r + model.confidence_at(u_r, v_r) * dz, min=t.min_depth)
+        z_new = torch.clamp(z_r + model.confidence_at(u_r, v_r, window_r) * dz, min=t.min_depth)
     else:   # the paper's "direct depth" ablation
         z_new = torch.clamp(dz, min=t.min_depth)
     if t.offset_direction == "ray":
@@ -414,9 +465,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     if n_valid == 0:
         return None
     # Weighted squared colour difference, mean over RGB, in [0, 1] units.
-    diff = patch_f - patch_r
-    diff2 = (diff * diff).sum(dim=-1)                                # (M, K*K)
-    photo_each = (diff2 @ weights) * (1.0 / (3 * 255.0**2))          # (M,)
+    photo_each = weighted_patch_ssd(patch_f, patch_r, weights) * (1.0 / (3 * 255.0**2))
     # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a
     # degenerate one (a point behind the camera) cannot put NaN into the weights.
     zero = photo_each.new_zeros(())

@@ -44,8 +44,11 @@ def test_bench_compare_reports_interleaved_ratios(capsys):
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert list(res["presets"]) == ["paper", "official"]
     p, o = res["presets"]["paper"], res["presets"]["official"]
-    assert p["ratio"] == 1.0
+    assert p["ratio"] == 1.0 and p["paired_ratio"] == 1.0
     assert o["ratio"] == pytest.approx(o["epoch_s"] / p["epoch_s"])
+    # one round: its paired ratio is that round's, which is the medians' ratio
+    assert o["paired_ratio"] == pytest.approx(o["ratio"])
+    assert o["paired_ratio_iqr"] == pytest.approx([o["paired_ratio"]] * 2)
     for r in (p, o):
         assert r["step_s"] > 0 and r["epoch_pass_s"] > 0
         assert r["epoch_s"] == pytest.approx(2 * r["step_s"] + r["epoch_pass_s"])
@@ -57,3 +60,39 @@ def test_bench_compare_rejects_bad_arguments():
 
     with pytest.raises(HndrError, match="compare"):
         main(["--compare", ",", "--frames", "3"])
+
+
+def test_epoch_vs_commit_script_times_an_exported_commit(tmp_path, capsys):
+    """compare/scripts/neural_epoch_vs_commit.py: the base commit's hndr_neural is
+    exported, imported under another name (not today's module) and timed beside
+    today's presets; the JSON holds both frame counts with the base's ratio 1."""
+    import importlib.util
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    spec = importlib.util.spec_from_file_location(
+        "epoch_vs_commit", root / "compare" / "scripts" / "neural_epoch_vs_commit.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "evc.json"
+    try:
+        assert mod.main(["--base", "HEAD", "--rounds", "1", "--steps", "1",
+                         "--presets", "paper", "--json", str(out)]) == 0
+        base_mod = sys.modules["hndr_neural_base.train"]
+        assert "hndr_neural_base" in base_mod.__file__ and "hndr_neural/" not in base_mod.__file__
+    finally:
+        for name in [m for m in sys.modules if m.startswith("hndr_neural_base")]:
+            del sys.modules[name]
+    res = json.loads(out.read_text())
+    assert set(res["frames"]) == {"30", "120"}
+    for rows in res["frames"].values():
+        assert rows["HEAD:paper"]["ratio"] == 1.0
+        assert rows["paper"]["step_s"] > 0 and rows["paper"]["ratio"] > 0
+    assert "against HEAD:paper" in capsys.readouterr().out

@@ -155,6 +155,23 @@ def test_median_filter_matches_scipy():
         np.testing.assert_array_equal(out, ref)
 
 
+def test_median_filter_numpy_and_torch_selections_agree():
+    """A CPU map without a gradient takes the np.partition selection, one with a
+    gradient the torch.median one (the GPU's path): same values, both paddings,
+    ties included (a quantised map)."""
+    x = np.round(RNG.normal(size=(41, 23)) * 3).astype(np.float32) / 3
+    for k in (5, 11):
+        for pad in ("zero", "reflect"):
+            fast = median_filter(torch.from_numpy(x), k, rows_per_chunk=9, padding=pad)
+            xt = torch.from_numpy(x).requires_grad_()
+            slow = median_filter(xt, k, rows_per_chunk=9, padding=pad)
+            assert slow.requires_grad and not fast.requires_grad   # the two paths ran
+            np.testing.assert_array_equal(fast.numpy(), slow.detach().numpy())
+    ref = ndimage.median_filter(x, size=11, mode="constant", cval=0.0)
+    np.testing.assert_array_equal(median_filter(torch.from_numpy(x), 11, padding="zero").numpy(),
+                                  ref)
+
+
 def test_positional_encoding_layout():
     p = torch.tensor([[0.25, 0.5, 0.4]], dtype=torch.float64)
     e = positional_encoding(p, 6, True)
@@ -167,3 +184,39 @@ def test_positional_encoding_layout():
     np.testing.assert_allclose(e[0, 6 + 6 * k : 6 + 6 * k + 3].numpy(),
                                np.cos(2**k * np.pi * p[0].numpy()), atol=1e-12)
     assert positional_encoding(p, 4, False).shape == (1, 24)
+
+
+def test_window_interpolation_analytic_derivatives():
+    """The hand-written backward of the window interpolation (used when the image
+    carries no gradient) against finite differences (gradcheck) and against
+    autograd through the plain lerps."""
+    from hndr_neural.geometry import interpolate_window
+
+    win = torch.as_tensor(RNG.random((6, 4, 4, 2)) * 255)
+    fu = torch.as_tensor(RNG.random((6, 1, 1, 1))).requires_grad_()
+    fv = torch.as_tensor(RNG.random((6, 1, 1, 1))).requires_grad_()
+    assert torch.autograd.gradcheck(interpolate_window, (win, fu, fv), eps=1e-6, atol=1e-6)
+    gout = torch.as_tensor(RNG.normal(size=(6, 3, 3, 2)))
+    fast = torch.autograd.grad((interpolate_window(win, fu, fv) * gout).sum(), (fu, fv))
+    win_g = win.clone().requires_grad_()             # a differentiable window: plain lerps
+    plain = torch.autograd.grad((interpolate_window(win_g, fu, fv) * gout).sum(), (fu, fv))
+    for a, b in zip(fast, plain):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
+    only_u = torch.autograd.grad((interpolate_window(win, fu, fv.detach()) * gout).sum(), fu)
+    torch.testing.assert_close(only_u[0], fast[0], rtol=1e-12, atol=1e-9)
+
+
+def test_weighted_patch_ssd_derivatives():
+    """The photometric term's hand-written backward against finite differences,
+    in both patches (the reference patch carries a gradient under pose refinement)."""
+    from hndr_neural.train import weighted_patch_ssd
+
+    a = torch.as_tensor(RNG.random((5, 9, 3))).requires_grad_()
+    b = torch.as_tensor(RNG.random((5, 9, 3))).requires_grad_()
+    w = torch.as_tensor(RNG.random(9))
+    assert torch.autograd.gradcheck(weighted_patch_ssd, (a, b, w), eps=1e-6, atol=1e-6)
+    d = (a - b).detach()
+    np.testing.assert_allclose(weighted_patch_ssd(a, b, w).detach().numpy(),
+                               ((d * d).sum(-1) @ w).numpy(), rtol=1e-12)
+    with pytest.raises(ValueError, match="weights"):
+        weighted_patch_ssd(a, b, w.clone().requires_grad_())

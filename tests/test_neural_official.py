@@ -284,3 +284,32 @@ def test_fast_zero_padded_paths_equal_the_masked_sampler():
     slow = (sample_patches_window_zero(m[:, None], (20, 16), u, v, 5)[0][..., 0]
             * (g1[:, None] * g1[None, :]).reshape(-1)).mean(dim=-1)
     torch.testing.assert_close(fast, slow, rtol=0, atol=1e-12)
+    torch.testing.assert_close(torch.autograd.grad(fast.sum(), (img, u, v)),
+                               torch.autograd.grad(slow.sum(), (img, u, v)), rtol=0, atol=1e-10)
+
+
+def test_one_window_serves_the_image_patch_and_the_confidence_patch():
+    """The training step computes the reference patches' window once and passes it
+    to the confidence patch mean: same values and gradients as computing it twice;
+    a window of another map shape or patch size is refused."""
+    from hndr_neural.geometry import (gaussian_patch_mean, sample_patches_zero_padded,
+                                      zero_padded_window)
+    rng = np.random.default_rng(5)
+    img = torch.tensor(rng.random((20 * 16, 3)), dtype=torch.float64)
+    conf = torch.tensor(rng.random(20 * 16), dtype=torch.float64, requires_grad=True)
+    u = torch.as_tensor(rng.uniform(-8, 24, 200), dtype=torch.float64).requires_grad_()
+    v = torch.as_tensor(rng.uniform(-8, 28, 200), dtype=torch.float64).requires_grad_()
+    g1 = torch.as_tensor(np.exp(-np.arange(-2, 3) ** 2 / 2.0))
+    win = zero_padded_window(u, v, (20, 16), 5)
+    assert 0 < len(win.edge) < 200                       # both kinds of window occur
+    shared = (sample_patches_zero_padded(img, (20, 16), u, v, 5, window=win)[0].sum()
+              + gaussian_patch_mean(conf, (20, 16), u, v, g1, window=win).sum())
+    own = (sample_patches_zero_padded(img, (20, 16), u, v, 5)[0].sum()
+           + gaussian_patch_mean(conf, (20, 16), u, v, g1).sum())
+    torch.testing.assert_close(shared, own, rtol=0, atol=1e-12)
+    torch.testing.assert_close(torch.autograd.grad(shared, (conf, u, v)),
+                               torch.autograd.grad(own, (conf, u, v)), rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="window"):
+        gaussian_patch_mean(conf, (16, 20), u, v, g1, window=win)
+    with pytest.raises(ValueError, match="window"):
+        sample_patches_zero_padded(img, (20, 16), u, v, 3, window=win)

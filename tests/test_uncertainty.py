@@ -106,6 +106,44 @@ def test_tie_of_two_hypotheses_spans_the_gap():
     assert np.sqrt(tie_variance(m1, m2, np.ones(shape, bool), np.full(shape, 0.30))).max() < 1e-4
 
 
+def test_phone_depth_likelihood_settles_a_tie_only_where_it_is_sharp():
+    """With the LiDAR's likelihood in the sweep's posterior, a tie between 0.30 and
+    0.45 m is settled towards the phone depth when its error is a millimetre, and
+    left as it was when its error is metres; the weights are those of the
+    product, checked by hand on one pixel."""
+    shape = (3, 3)
+    hyp = [np.full(shape, z) for z in (0.30, 0.35, 0.40, 0.45)]
+    costs = np.stack([np.full(shape, v) for v in (1.0, 9.0, 9.0, 1.0)])
+    z_l = np.full(shape, 0.30)
+    active, z = np.ones(shape, bool), np.full(shape, 0.30)
+    sharp = hypothesis_moments(costs, hyp, 0.1, prior=(z_l, np.full(shape, 1e-6)))
+    assert np.sqrt(tie_variance(*sharp, active, z)).max() < 1e-6
+    vague = hypothesis_moments(costs, hyp, 0.1, prior=(z_l, np.full(shape, 1e6)))
+    np.testing.assert_allclose(np.sqrt(tie_variance(*vague, active, z)), 0.15 / np.sqrt(2),
+                               rtol=1e-3)
+    # one LiDAR sigma of 0.1 m: the weights of 0.30 and 0.45 are 1 : exp(-1.125)
+    m1, _ = hypothesis_moments(costs, hyp, 0.1, prior=(z_l, np.full(shape, 0.01)))
+    w = np.exp(-np.array([0.0, 80.0, 80.0, 0.0]) - (np.array([0.0, 0.05, 0.1, 0.15]) ** 2
+                                                     / 0.02))
+    np.testing.assert_allclose(m1, (w @ [0.30, 0.35, 0.40, 0.45]) / w.sum(), rtol=1e-12)
+
+
+def test_lidar_local_variance_at_a_step_and_on_planes():
+    """The blur's share of the phone depth's error: 0 on a fronto-parallel plane,
+    slope^2 sigma^2 on a tilted one, h^2 / 4 at the edge of a step of height h
+    (the blurred step's error there), falling off within a few footprints."""
+    from hndr_classic.explicit.uncertainty import lidar_local_variance
+
+    yy, xx = np.mgrid[0:40, 0:60].astype(np.float64)
+    assert lidar_local_variance(np.full((40, 60), 0.5), 3.0).max() < 1e-15
+    tilted = lidar_local_variance(0.5 + 1e-4 * xx, 3.0)[13:-13, 13:-13]
+    np.testing.assert_allclose(tilted, (1e-4 * 3.0) ** 2, rtol=0.02)
+    step = np.where(xx < 29.5, 0.4, 0.6)                  # the edge half-way 29 | 30
+    v = lidar_local_variance(step, 3.0)
+    assert 0.5 * (v[20, 29] + v[20, 30]) == pytest.approx(0.2**2 / 4, rel=0.05)
+    assert v[20, 29] > v[20, 25] > v[20, 20] > 0 and v[20, 5] < 1e-10
+
+
 def test_uncertainty_metrics_on_gaussian_errors():
     rng = np.random.default_rng(0)
     H, W = 120, 90
@@ -233,3 +271,25 @@ def test_mode_shape_variance_is_the_gauge_move_with_the_level_pinned():
     assert sd[np.argmin(np.abs(z[:, 0] - z_ref)), 0] < 0.1 * sd.max()
     # 4 mm at 0.66 m with full share: the tilt a 1 % mode error leaves on a tabletop
     assert sd[-1, -1] == pytest.approx(0.66 * 0.65 * 0.01, rel=1e-6)
+
+
+def test_sweep_tie_term_is_sharp_away_from_edges_and_still_covers_them(tmp_path):
+    """A tabletop with depth edges (480x360, 8 frames, realistic tracking error):
+    with the phone depth's likelihood in the sweep's posterior the error bars
+    rank the errors (removing the 20 % largest sigma removes >= 40 % of the MAE,
+    AUSE < 2.5 mm; measured 51.5 % and 1.99 mm, without the likelihood 32.6 % and
+    3.20 mm) and near the edges still cover the truth (within 2 sigma >= 0.85;
+    measured 0.909)."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.explicit.api import refine_classic
+    from hndr_classic.result import RefineRequest
+    from hndr_classic.synth import SynthConfig, render_bundle
+
+    b = load_bundle(render_bundle(SynthConfig("tabletop", num_frames=8, seed=5, scale=4),
+                                  tmp_path / "t.npz"))
+    res = refine_classic(b, RefineRequest(progress=False))
+    m = uncertainty_metrics(res.depth, res.depth_std, b.gt_depth)
+    assert m["gt_mae_drop20_pct"] >= 40.0
+    assert m["gt_ause_mm"] < 2.5
+    assert m["gt_within_2sigma_near_edge"] >= 0.85
+    assert 0.6 <= m["gt_within_1sigma"] <= 0.9

@@ -825,23 +825,28 @@ def _uncertainty(run: _Run, state: LevelState):
     if run.unc_level is not None and run.unc_level[0] is not run.last_level[0]:
         coarse = system(run.unc_level)
         coarse.rho = fine.rho  # measured where the final depth lives
-    tie = None
-    st = run.search_stats
-    if st and run.search_lv is not None:
-        shape = run.plan.shapes[lv]
-        if run.search_lv == lv:
-            m1, m2, active = st["m1"], st["m2"], st["active"]
-        else:
-            m1, m2 = _resize(st["m1"], shape), _resize(st["m2"], shape)
-            active = _resize(st["active"].astype(np.float32), shape) > 0.5
-        tie = (m1, m2, active, run.search_scale)
+    st = run.search_stats or {}
+    swept = bool(st) and run.search_lv is not None
+    shape = run.plan.shapes[lv]
+    active = None
+    if swept:
+        active = (st["active"] if run.search_lv == lv
+                  else _resize(st["active"].astype(np.float32), shape) > 0.5)
     share = state.c0 if state.c0 is not None else np.ones_like(z)
-    lidar_var = (unc.lidar_noise_var(z, run.z_lidar(lv), share, None if tie is None else tie[2])
+    lidar_var = (unc.lidar_noise_var(z, run.z_lidar(lv), share, active)
                  if cfg.use_offsets and cfg.lidar_init == "zavg" else None)
     # one LiDAR error is shared by the pixels of its blur footprint (2 pi sigma^2
     # depth-grid cells, sigma its measured edge blur), not drawn per cell
     blur = edge_blur_sigma_px(run.zlow)
-    cells = 2.0 * np.pi * (2.0 if blur is None else blur) ** 2
+    blur = 2.0 if blur is None else blur
+    cells = 2.0 * np.pi * blur ** 2
+    tie = None
+    if swept:
+        assert active is not None
+        m1, m2 = _sweep_moments(run, st, lidar_var, blur)
+        if run.search_lv != lv:
+            m1, m2 = _resize(m1, shape), _resize(m2, shape)
+        tie = (m1, m2, active, run.search_scale)
     for s_ in (fine, coarse):
         if s_ is not None:
             s_.lidar_var = lidar_var
@@ -858,6 +863,31 @@ def _uncertainty(run: _Run, state: LevelState):
         lidar_cells=int(run.zlow.size), path_weight=path_weight, path_sigma=cfg.pose_sigma_rel,
         lidar_calib_sigma=cfg.uncertainty_lidar_scale_sigma, tie=tie,
         mode=_mode_uncertainty(run, z, share))
+
+
+def _sweep_moments(run: _Run, st: dict, lidar_var: float | None,
+                   blur_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Moments of the sweep's discrete posterior on its own grid
+    (:func:`~.uncertainty.hypothesis_moments`), with the phone depth's likelihood:
+    its measured noise plus what its blur can leave it off by where the depth
+    varies within its footprint (:func:`~.uncertainty.lidar_local_variance`).
+    Without that likelihood the posterior spreads over every hypothesis the search
+    patch cannot tell apart, also on smooth surfaces where the phone depth is right
+    to a millimetre (there the spread had a median of 10-23 mm against errors of
+    0.5-1.6 mm). Hypotheses and phone depth compare at the gauge's scale since the
+    sweep ``s``: ``s z_k`` against ``Z_L``."""
+    from hndr_classic.explicit import uncertainty as unc
+
+    costs, lo, hi = st["costs"], st["lo"], st["hi"]
+    n = costs.shape[0]
+    hyp = [lo + (hi - lo) * (k / (n - 1)) for k in range(n)]
+    if not (run.cfg.use_offsets and run.cfg.lidar_init == "zavg"):
+        return unc.hypothesis_moments(costs, hyp, st["temperature"])
+    z_l = np.asarray(st["z_lidar"], np.float64)
+    sigma = max(blur_px * z_l.shape[1] / run.zlow.shape[1], 0.5)
+    s = float(run.search_scale)
+    var_l = np.maximum(unc.lidar_local_variance(z_l, sigma) + (lidar_var or 0.0), 1e-12)
+    return unc.hypothesis_moments(costs, hyp, st["temperature"], prior=(z_l / s, var_l / (s * s)))
 
 
 def _mode_uncertainty(run: _Run, z: np.ndarray, share: np.ndarray) -> tuple[float, float] | None:

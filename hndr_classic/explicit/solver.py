@@ -438,10 +438,11 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     best_frames : float
         In ``(0, 1]``: the fraction of the frames averaged per pixel (1: all).
     stats : dict, optional
-        If given, receives ``m1``, ``m2`` (first and second moments of the
-        hypotheses' discrete posterior at temperature ``accept * s^2``,
-        :func:`~.uncertainty.hypothesis_moments`) and ``active`` (the pixels
-        whose window spans a depth edge), for ``depth_std``.
+        If given, receives what ``depth_std`` needs of the sweep: ``costs`` (n, H,
+        W) float32, the hypotheses' range ``lo``, ``hi`` (H, W), ``z_lidar``,
+        ``temperature`` (``accept * s^2``, for
+        :func:`~.uncertainty.hypothesis_moments`) and ``active`` (the pixels whose
+        window spans a depth edge).
 
     Returns
     -------
@@ -491,12 +492,12 @@ def plane_sweep(problem: LevelProblem, z_lidar: np.ndarray, frames, candidates: 
     accepted = ((base_cost - best) > accept * s2) & edge
     z = np.where(accepted, z_best, z_lidar)
     if stats is not None:
-        from hndr_classic.explicit.uncertainty import hypothesis_moments
-
         t_stats = time.perf_counter()
         # cost differences below the acceptance margin are what the sweep itself
-        # treats as indistinguishable: that margin is the posterior's temperature
-        m1, m2 = hypothesis_moments(cs, hyp[:n], max(accept * s2, 1e-12))
-        stats.update(m1=m1, m2=m2, active=edge,
+        # treats as indistinguishable: that margin is the posterior's temperature.
+        # The moments are taken at the end of the run, when the LiDAR's own error
+        # (measured against the final depth) is known.
+        stats.update(costs=cs, lo=lo, hi=hi, z_lidar=z_lidar,
+                     temperature=max(accept * s2, 1e-12), active=edge,
                      seconds=time.perf_counter() - t_stats)
     return z, accepted

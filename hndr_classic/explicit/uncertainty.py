@@ -193,12 +193,15 @@ def scale_log_sigma(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray, n_cel
 
 
 # ------------------------------------------------------------------ search ties
-def hypothesis_moments(costs: np.ndarray, hyp, temperature: float):
+def hypothesis_moments(costs: np.ndarray, hyp, temperature: float,
+                       prior: tuple[np.ndarray, np.ndarray] | None = None):
     """First and second moments of the sweep's discrete depth posterior per pixel.
 
-    ``p_k ∝ exp(-(C_k - min_k C_k) / T)`` over the hypotheses; where two distant
-    hypotheses nearly tie the second moment about either is of the order of the
-    gap squared, which is what ``depth_std`` must cover at a depth edge.
+    ``p_k ∝ exp(-(C_k - min_k C_k) / T)`` over the hypotheses, times the LiDAR's
+    likelihood ``exp(-(z_k - Z_L)^2 / (2 v_L))`` when ``prior = (Z_L, v_L)`` is
+    given; where two distant hypotheses nearly tie the second moment about either
+    is of the order of the gap squared, which is what ``depth_std`` must cover at
+    a depth edge.
 
     Parameters
     ----------
@@ -208,23 +211,64 @@ def hypothesis_moments(costs: np.ndarray, hyp, temperature: float):
         The hypotheses' depths (metres).
     temperature : float
         ``T`` in cost units (> 0).
+    prior : ((H, W) array, (H, W) array), optional
+        The phone depth and its local error variance (m^2, > 0).
 
     Returns
     -------
     m1, m2 : (H, W) float64 arrays
         ``E[z]`` and ``E[z^2]``.
     """
-    cmin = costs.min(axis=0)
-    wsum = np.zeros(cmin.shape)
-    m1 = np.zeros(cmin.shape)
-    m2 = np.zeros(cmin.shape)
+    logw = [-(costs[k].astype(np.float64)) / temperature for k in range(len(hyp))]
+    if prior is not None:
+        z_l, v_l = (np.asarray(a, np.float64) for a in prior)
+        for k, zk in enumerate(hyp):
+            logw[k] = logw[k] - (np.asarray(zk, np.float64) - z_l) ** 2 / (2.0 * v_l)
+    lmax = np.max(logw, axis=0)
+    wsum = np.zeros(lmax.shape)
+    m1 = np.zeros(lmax.shape)
+    m2 = np.zeros(lmax.shape)
     for k, zk in enumerate(hyp):
-        w = np.exp(-(costs[k].astype(np.float64) - cmin) / temperature)
+        w = np.exp(logw[k] - lmax)
         zk = np.asarray(zk, np.float64)
         wsum += w
         m1 += w * zk
         m2 += w * zk * zk
     return m1 / wsum, m2 / wsum
+
+
+def lidar_local_variance(z_lidar: np.ndarray, sigma_px: float) -> np.ndarray:
+    """How far the phone depth may be off at each pixel because of its blur.
+
+    The phone depth is the true depth averaged over a footprint of standard
+    deviation ``sigma_px`` (its measured edge blur), so where the depth varies
+    within that footprint (at a depth edge) it can be off by about that variation:
+    the Gaussian-weighted variance of the phone depth itself over its footprint,
+    ``G * Z^2 - (G * Z)^2``. At the edge of a step of height ``h`` it is ``h^2 / 4``,
+    the square of the blurred step's error there; it falls off over a few
+    footprints; on a smooth surface it is ``slope^2 sigma^2`` (a tilted plane, which
+    blurring leaves unchanged, counts: a conservative side kept on purpose, since
+    the variance about the local plane is 36 % of the step's squared error at the
+    edge and made the error bars there too narrow).
+
+    Parameters
+    ----------
+    z_lidar : (H, W) array
+        Phone depth on this level's grid (metres).
+    sigma_px : float
+        Footprint on this grid (pixels, > 0).
+
+    Returns
+    -------
+    var : (H, W) float64 array
+        m^2.
+    """
+    import cv2
+
+    z = np.asarray(z_lidar, np.float64)
+    mean = cv2.GaussianBlur(z, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    mean2 = cv2.GaussianBlur(z * z, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    return np.maximum(mean2 - mean * mean, 0.0)
 
 
 # ------------------------------------------------------------------ result

@@ -290,6 +290,24 @@ def interpolate_window(win: torch.Tensor, fu: torch.Tensor, fv: torch.Tensor) ->
     return torch.lerp(rows[:, :-1], rows[:, 1:], fv)
 
 
+def _unclamped_centres(u: torch.Tensor, v: torch.Tensor, shape: tuple[int, int],
+                       patch_size: int):
+    """Patch centres for zero padding: ``(finite, uc, vc, u0, v0)``, non-finite
+    centres moved far outside (their windows read zeros), ``u0, v0`` the integer
+    parts (no gradient)."""
+    H, W = shape
+    finite = torch.isfinite(u) & torch.isfinite(v)
+    # Far-away centres only need to land outside the image; clamping keeps the
+    # integer arithmetic bounded without changing which neighbours are inside.
+    far = float(2 * (H + W + patch_size))
+    uc = torch.nan_to_num(u, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    vc = torch.nan_to_num(v, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    with torch.no_grad():
+        u0 = torch.floor(uc)
+        v0 = torch.floor(vc)
+    return finite, uc, vc, u0, v0
+
+
 def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
                                u: torch.Tensor, v: torch.Tensor, patch_size: int,
                                win_offsets: torch.Tensor | None = None,
@@ -320,15 +338,8 @@ def sample_patches_window_zero(image_flat: torch.Tensor, shape: tuple[int, int],
     H, W = shape
     K = patch_size
     r = (K - 1) // 2
-    finite = torch.isfinite(u) & torch.isfinite(v)
-    # Far-away centres only need to land outside the image; clamping keeps the
-    # integer arithmetic bounded without changing which neighbours are inside.
-    far = float(2 * (H + W + K))
-    uc = torch.nan_to_num(u, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
-    vc = torch.nan_to_num(v, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    finite, uc, vc, u0, v0 = _unclamped_centres(u, v, shape, K)
     with torch.no_grad():
-        u0 = torch.floor(uc)
-        v0 = torch.floor(vc)
         d = torch.arange(K + 1, device=u.device)
         cols = u0.long()[:, None] - r + d[None, :]                 # (M, K+1)
         rows = v0.long()[:, None] - r + d[None, :]
@@ -413,15 +424,8 @@ def zero_padded_window(u: torch.Tensor, v: torch.Tensor, shape: tuple[int, int],
     H, W = shape
     K = patch_size
     r = (K - 1) // 2
-    finite = torch.isfinite(u) & torch.isfinite(v)
-    # Far-away centres only need to land outside the image; clamping keeps the
-    # integer arithmetic bounded without changing which neighbours are inside.
-    far = float(2 * (H + W + K))
-    uc = torch.nan_to_num(u, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
-    vc = torch.nan_to_num(v, nan=-far, posinf=far, neginf=-far).clamp(-far, far)
+    finite, uc, vc, u0, v0 = _unclamped_centres(u, v, shape, K)
     with torch.no_grad():
-        u0 = torch.floor(uc)
-        v0 = torch.floor(vc)
         c0 = u0.long() - r                      # first window column and row
         r0 = v0.long() - r
         whole = (c0 >= 0) & (c0 <= W - 1 - K) & (r0 >= 0) & (r0 <= H - 1 - K)

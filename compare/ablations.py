@@ -14,6 +14,8 @@ configuration-free ``zavg`` baseline only takes part in the frame ablation.
 ``presets``   the neural solver's ``official`` (public code), ``paper`` (text), ``quick``
 ``poses``     stored poses vs learned pose corrections (``refine_poses``)
 ``brightness`` per-frame brightness gain and offset vs brightness constancy (classic)
+``lidar-weight`` the paper's LiDAR weight throughout vs a final solve under the LiDAR's
+              measured likelihood (``lidar_weight_final``, classic)
 ============  =====================================================================
 """
 
@@ -117,6 +119,18 @@ ABLATIONS: dict[str, Ablation] = {
             expectation="Frames at one exposure: the two should agree to a percent or so; "
                         "frames whose exposure differs (auto-exposure, flicker) break "
                         "brightness constancy's pose steps (docs/explicit-solver.md).",
+        ),
+        Ablation(
+            "lidar-weight", "Paper's LiDAR weight vs the LiDAR's measured likelihood",
+            # the explicit solver's final stage; the MLP has no such key and is
+            # reported as not supported
+            (Variant("alpha throughout", overrides=(("lidar_weight_final", "alpha"),)),
+             Variant("final solve, measured", overrides=(("lidar_weight_final", "measured"),))),
+            uses_config=True,
+            expectation="Where the images resolve the depth (depth edges, full resolution) "
+                        "the two agree; where they barely do (millimetre relief at 480x360) "
+                        "the measured weight keeps the depth with the phone depth instead of "
+                        "photometric noise (docs/explicit-solver.md).",
         ),
     ]
 }

@@ -208,5 +208,8 @@ def test_refine_tells_the_user_when_exposures_differ():
 
     assert brightness_note({}) is None
     assert brightness_note({"brightness_gain_range": [0.999, 1.002]}) is None
+    # the estimator's error on frames of one exposure (independent renderer): silent
+    assert brightness_note({"brightness_gain_range": [1.002, 1.009]}) is None
+    assert brightness_note({"brightness_gain_range": [0.985, 1.004]}) is not None
     note = brightness_note({"brightness_gain_range": [0.9592, 1.0665]})
     assert note is not None and "0.959-1.067" in note and "brightness" in note

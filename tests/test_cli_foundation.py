@@ -103,6 +103,23 @@ def test_refine_zavg_and_evaluate_agree_with_independent_implementations(
     assert ev["gt_absrel"] == pytest.approx(np.mean(ae / 1000 / gt[m]), rel=1e-6)
     for k in (1, 2, 5):
         assert ev[f"gt_within_{k}mm"] == pytest.approx(np.mean(ae <= k), abs=1e-9)
+    assert (ev["gt_min_depth_m"], ev["gt_max_depth_m"]) == (0.15, 0.65)
+
+    # --gt-range: the true depths counted are the user's (a scene beyond 0.65 m)
+    lo, hi = 0.40, 0.46
+    rc, out, _ = run_main(capsys, "evaluate", scene_bundle.path, out_npz, "--json",
+                          "--gt-range", str(lo), str(hi))
+    assert rc == 0
+    ev_r = json.loads(out)
+    m_r = np.zeros(gt.shape, bool)
+    m_r[16:-16, 16:-16] = True
+    m_r &= (gt >= lo) & (gt <= hi)
+    assert 0 < m_r.sum() < m.sum()
+    assert ev_r["gt_pixels"] == m_r.sum()
+    assert ev_r["gt_mae_mm"] == pytest.approx(np.abs(depth[m_r] - gt[m_r]).mean() * 1000, rel=1e-6)
+    assert (ev_r["gt_min_depth_m"], ev_r["gt_max_depth_m"]) == (lo, hi)
+    rc, _, err = run_main(capsys, "evaluate", scene_bundle.path, out_npz, "--gt-range", "0.7", "0.2")
+    assert rc != 0 and "gt range" in err
 
 
 def test_evaluate_npy_other_size_and_frames(capsys, scene_bundle, tmp_path):

@@ -206,6 +206,57 @@ def test_recovers_relief_better_than_zavg(bundle):
     assert res.extras["level_seconds"]
 
 
+def test_final_solve_weighs_the_lidar_by_its_measured_likelihood(bundle):
+    """The final solve's LiDAR weight is the likelihood alpha' = tau / (a sigma_L^2 n)
+    (never below alpha); it pulls the depth toward the phone depth and, on this
+    bundle whose phone depth is blurred but unbiased, not away from the truth."""
+    from hndr_classic.explicit.config import ClassicConfig
+
+    common = {"refine_poses": False, "uncertainty": False}
+    old = refine_classic(bundle, RefineRequest(progress=False, overrides={
+        **common, "lidar_weight_final": "alpha"}))
+    new = refine_classic(bundle, RefineRequest(progress=False, overrides=common))
+    assert "final_alpha" not in old.extras
+    alpha = new.extras["final_alpha"]
+    assert alpha >= ClassicConfig().alpha
+    # the toy's phone depth is off by ~1 mm where the depth is photometric: the
+    # likelihood of such a sensor outweighs the paper's alpha (which would mean ~10 cm)
+    sigma_l = new.extras["final_lidar_sigma_mm"]
+    assert 0.05 < sigma_l < 20.0
+    assert alpha > 2 * ClassicConfig().alpha, alpha
+    zl = z_avg(bundle)
+    m = evaluation_mask(bundle.gt_depth)
+    pull_old = np.abs(old.depth - zl)[m].mean()
+    pull_new = np.abs(new.depth - zl)[m].mean()
+    assert pull_new < 0.9 * pull_old, (pull_new, pull_old)
+    err_old = depth_metrics(old.depth, bundle.gt_depth)["gt_mae_mm"]
+    err_new = depth_metrics(new.depth, bundle.gt_depth)["gt_mae_mm"]
+    assert err_new < 1.1 * err_old, (err_new, err_old)
+    # switched off, the run is the one without the stage
+    off = refine_classic(bundle, RefineRequest(progress=False, overrides={
+        **common, "final_iterations": 0}))
+    assert np.array_equal(off.depth, old.depth)
+
+
+def test_lidar_weight_ablation_and_config():
+    from compare.ablations import ABLATIONS, parse_ablations
+    from hndr_classic.errors import ConfigError
+    from hndr_classic.explicit.config import load_config
+    from hndr_neural.config import load_config as neural_config
+
+    assert parse_ablations(["lidar-weight"]) == ["lidar-weight"]
+    v = {x.label: dict(x.overrides) for x in ABLATIONS["lidar-weight"].variants}
+    assert v == {"alpha throughout": {"lidar_weight_final": "alpha"},
+                 "final solve, measured": {"lidar_weight_final": "measured"}}
+    assert load_config().lidar_weight_final == "measured"
+    with pytest.raises(ConfigError, match="lidar_weight_final"):
+        load_config(overrides={"lidar_weight_final": "double"})
+    with pytest.raises(ConfigError, match="final_iterations"):
+        load_config(overrides={"final_iterations": -1})
+    with pytest.raises(ConfigError, match="lidar_weight_final"):   # harness: "not supported"
+        neural_config("quick", None, v["alpha throughout"])
+
+
 def test_deterministic(bundle):
     req = RefineRequest(progress=False, overrides={"iterations": [3]})
     a = refine_classic(bundle, req).depth

@@ -69,7 +69,8 @@ def _cmd_inspect(args) -> int:
 
 
 def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False,
-                   depth_std: np.ndarray | None = None) -> dict:
+                   depth_std: np.ndarray | None = None,
+                   gt_range_m: tuple[float, float] | None = None) -> dict:
     """PE and (when the bundle has ``gt_depth``) ground-truth metrics of a depth map.
 
     A depth map of another size is bilinearly resized to the image first. Pixels the
@@ -82,8 +83,19 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     (same shape as ``depth``) and ground truth, also the uncertainty metrics of
     :func:`~hndr_classic.metrics.uncertainty_metrics` (the sparsification curves
     as lists).
+
+    The ground-truth metrics count the pixels of
+    :func:`~hndr_classic.metrics.evaluation_mask`: true depth within ``gt_range_m``
+    (default ``(GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)``, the tabletop range of the
+    synthetic scenes, 0.15-0.65 m) and away from a 16 px border; the range used is
+    reported as ``gt_min_depth_m`` / ``gt_max_depth_m``.
     """
     from hndr_classic.lidar import z_avg
+    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, evaluation_mask
+
+    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
+        raise HndrError(f"gt range: need 0 <= min < max (metres), got {lo}, {hi}")
 
     if depth_std is not None and bundle.gt_depth is not None:
         if depth_std.shape != depth.shape:
@@ -98,9 +110,11 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     out = {"pe_mae": pe.mae, "pe_mse": pe.mse, "pe_frames": len(pe.frames),
            "pe_samples": pe.n_samples, "pe_coverage": float(defined.mean())}
     if bundle.gt_depth is not None:
-        out.update(depth_metrics(depth, bundle.gt_depth, fill=fill))
+        mask = evaluation_mask(bundle.gt_depth, lo, hi)
+        out.update(depth_metrics(depth, bundle.gt_depth, mask=mask, fill=fill))
+        out.update(gt_min_depth_m=float(lo), gt_max_depth_m=float(hi))
         if depth_std is not None:
-            out.update(uncertainty_metrics(depth, std_img, bundle.gt_depth))
+            out.update(uncertainty_metrics(depth, std_img, bundle.gt_depth, mask=mask))
     return out
 
 
@@ -136,7 +150,7 @@ def _cmd_evaluate(args) -> int:
     depth_std = load_depth_std(args.depth, depth.shape)
     frames = parse_frame_spec(args.frames, bundle.num_frames)
     result = evaluate_depth(bundle, depth, frames=frames, progress=not args.json,
-                            depth_std=depth_std)
+                            depth_std=depth_std, gt_range_m=args.gt_range)
     result.update(evaluate_poses(bundle, load_result_poses(args.depth)))
     if args.json:
         print(json.dumps(result))
@@ -204,10 +218,13 @@ def _cmd_refine(args) -> int:
     return 0
 
 
-def brightness_note(extras: dict | None, tolerance: float = 0.005) -> str | None:
+def brightness_note(extras: dict | None, tolerance: float = 0.01) -> str | None:
     """A line for the user when the explicit solver's per-frame brightness gains
-    (``extras["brightness_gain_range"]``) differ from 1 by more than ``tolerance``
-    (the estimate's own error is ~0.1 %): the frames were not at one exposure."""
+    (``extras["brightness_gain_range"]``) differ from 1 by more than ``tolerance``:
+    the frames were not at one exposure. The estimate's own error is ~0.1 % on our
+    renders but reached 0.9 % on frames of one exposure from an independent renderer
+    (finer texture, per-channel noise), so 1 %: below that the note said "exposure
+    differs" of bundles where it did not."""
     rng = (extras or {}).get("brightness_gain_range")
     if not rng or max(abs(float(rng[0]) - 1.0), abs(float(rng[1]) - 1.0)) <= tolerance:
         return None
@@ -249,5 +266,8 @@ def register(sub) -> None:
     p.add_argument("bundle")
     p.add_argument("depth", help=".npy array or a refine output .npz")
     p.add_argument("--frames", default=None, help="query frames as for refine")
+    p.add_argument("--gt-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="true depths (m) that the ground-truth metrics count "
+                        "(default 0.15 0.65, the synthetic scenes' tabletop range)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_evaluate)

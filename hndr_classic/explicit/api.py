@@ -23,7 +23,7 @@ import functools
 import sys
 import time
 from typing import Any
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -213,6 +213,15 @@ class _Run:
     last_level: tuple | None = None
     #: The finest solved level of at most ``uncertainty_max_pixels`` (same form).
     unc_level: tuple | None = None
+    #: The phone depth's error variance (m^2) and the frames' score correlation,
+    #: measured after the pose rounds (:func:`_lidar_likelihood`), before any solve
+    #: under the LiDAR's likelihood; ``depth_std`` uses the same variance, because
+    #: measured after those solves it shrinks with the depth's pull toward the
+    #: phone depth. ``None``: not measured (yet).
+    lidar_var: float | None = None
+    lidar_rho: float = 0.0
+    #: LiDAR weight of each level solved under the likelihood, by level.
+    alpha_final: dict = field(default_factory=dict)
 
     def search_accepted_on(self, lv: int) -> np.ndarray:
         """The search's accepted pixels on level ``lv`` (bool)."""
@@ -307,6 +316,8 @@ def _total_work(plan: _Plan) -> int:
         if searches == 2 and _search_level(plan) == pose_lv:
             # the repeated sweep's winners are refitted on the pose level itself
             total += (cfg.pose_refit_iterations + 1) * len(plan.level_idx[pose_lv])
+    if _final_solve_on(cfg) and _pose_level(plan.shapes, cfg) == 0:
+        total += (cfg.final_iterations + 1) * len(plan.level_idx[0])
     if cfg.brightness != "none":   # one pass before the sweep, one after the first solve
         total += (2 if cfg.refine_poses else 1) * len(plan.level_idx[pose_lv])
     return total
@@ -697,6 +708,8 @@ def _level_loop(run: _Run):
             state = _reseed(run, problem, lv, state)
             run.reseed_pending = False
         idx = plan.level_idx[lv]
+        if run.lidar_var is not None:   # a level finer than the one it was measured on
+            wts = _likelihood_weights(run, problem, wts, lv, state, idx)
         state, d, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
                                     frames=[problem.frames[k] for k in idx], bar=run.bar,
                                     init_c=init_c)
@@ -739,6 +752,8 @@ def _level_loop(run: _Run):
                                                 bar=run.bar, log=log)
                 else:
                     run.reseed_pending = True
+        if lv == _pose_level(plan.shapes, cfg) and _final_solve_on(cfg):
+            state, d, log, wts = _lidar_likelihood(run, problem, wts, d, idx, state, log, lv)
         if not wts.update_c:
             state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
         logs.append(log)
@@ -747,6 +762,108 @@ def _level_loop(run: _Run):
             if plan.shapes[lv][0] * plan.shapes[lv][1] <= cfg.uncertainty_max_pixels:
                 run.unc_level = run.last_level
     return state, logs
+
+
+def _final_solve_on(cfg: ClassicConfig) -> bool:
+    return (cfg.lidar_weight_final == "measured" and cfg.final_iterations > 0
+            and cfg.use_offsets and cfg.lidar_init == "zavg")
+
+
+def _active_on(run: _Run, lv: int) -> np.ndarray | None:
+    """The sweep's depth-edge windows on level ``lv`` (``None`` without a sweep)."""
+    st = run.search_stats or {}
+    if not st or run.search_lv is None:
+        return None
+    if run.search_lv == lv:
+        return st["active"]
+    return _resize(st["active"].astype(np.float32), run.plan.shapes[lv]) > 0.5
+
+
+def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> tuple[float | None, float]:
+    """The phone depth's measured error variance (m^2, ``None`` where too few pixels
+    are photometric, :func:`~.uncertainty.lidar_noise_var`) and the number of level-``lv``
+    pixels that share one phone-depth error: its blur footprint, ``2 pi sigma_b^2``
+    depth cells with ``sigma_b`` the measured edge blur."""
+    from hndr_classic.explicit import uncertainty as unc
+
+    var = unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv))
+    blur = edge_blur_sigma_px(run.zlow)
+    blur = 2.0 if blur is None else blur
+    return var, 2.0 * np.pi * blur ** 2 * z.size / run.zlow.size
+
+
+def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int) -> float:
+    """``alpha' = tau / (a sigma_L^2 n) = sigma_e^2 / (Q_eff sigma_L^2 n)`` on a level
+    (:meth:`~.uncertainty.LevelSystem.alpha_post`), ``n`` the level pixels of one blur
+    footprint."""
+    assert run.lidar_var is not None
+    q_eff = n_frames / (1.0 + (n_frames - 1) * run.lidar_rho)
+    blur = edge_blur_sigma_px(run.zlow)
+    blur = 2.0 if blur is None else blur
+    cells = max(2.0 * np.pi * blur ** 2 * level_pixels / run.zlow.size, 1.0)
+    return noise_var / (q_eff * max(run.lidar_var, 1e-12) * cells)
+
+
+def _likelihood_weights(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int,
+                        state: LevelState, idx) -> LevelWeights:
+    """Level weights with the LiDAR term at its likelihood (never below ``alpha``),
+    the photometric noise measured on this level: its median patch energy at the
+    level's starting depth, the robust scale's own calibration (the one the level's
+    first pass would make)."""
+    if problem.s2 is None:
+        problem.calibrate_scale(state.depth(), [problem.frames[k] for k in idx])
+    a = _alpha_likelihood(run, pose_step.residual_variance(problem), len(idx),
+                          int(np.prod(problem.shape)))
+    alpha = max(a, run.cfg.alpha)
+    run.alpha_final[lv] = alpha
+    return replace(wts, alpha=alpha)
+
+
+def _lidar_likelihood(run: _Run, problem: LevelProblem, wts: LevelWeights, d, idx, state,
+                      log, lv: int):
+    """The LiDAR term from here on at its likelihood (stage 4b,
+    ``lidar_weight_final = "measured"``).
+
+    ``alpha`` is a regularisation weight; against the measured photometric noise it
+    would mean a phone-depth error of ~10 cm. Read as a negative log-likelihood the
+    objective's LiDAR term is ``alpha' = tau / (a sigma_L^2 n)``
+    (:meth:`~.uncertainty.LevelSystem.alpha_post`): ``tau = a sigma_e^2 / Q_eff`` the
+    measured photometric temperature, ``sigma_L^2`` the phone depth's error measured
+    where the depth is photometric and ``n`` the pixels of its blur footprint, which
+    share one error. Where the images hardly constrain the depth (millimetre relief
+    at 480x360) the depth then stays with the phone depth instead of following
+    photometric noise. Measured after the pose rounds (on the pose level): during
+    them the scale gauge reads the path scale from how far the depth has followed
+    the photometry, and a depth pinned to the phone depth hides it (tried:
+    ``alpha'`` at every level took a relief bundle from 1.0 to 2.2 mm). The finer
+    levels use it (:func:`_likelihood_weights`); where the pose level is the finest,
+    it is solved once more (``final_iterations``). ``alpha`` stays a floor: the
+    measurement may only strengthen the paper's pull."""
+    from hndr_classic.explicit import uncertainty as unc
+
+    cfg = run.cfg
+    z = state.depth()
+    share = state.c0 if state.c0 is not None else np.ones_like(z)
+    var, cells = _lidar_noise(run, z, share, lv)
+    if var is None:
+        return state, d, log, wts
+    frames = [problem.frames[k] for k in idx]
+    run.lidar_rho = unc.frame_residual_correlation(problem, z.astype(np.float32), frames)
+    run.lidar_var = var
+    run.timings["final_lidar_sigma_mm"] = float(np.sqrt(var) * 1e3)
+    if lv != 0 or cfg.final_iterations == 0:
+        return state, d, log, wts
+    assert wts.wx is not None and wts.wy is not None  # set by _level_weights
+    system = unc.LevelSystem(H=d.H, c=state.c, raw_energy=d.raw_energy, photo_mask=problem.mask,
+                             alpha=wts.alpha, area=problem.area, lam=wts.lam, wx=wts.wx,
+                             wy=wts.wy, n_frames=len(idx), rho=run.lidar_rho, lidar_var=var,
+                             pixels_per_cell=cells)
+    alpha = max(system.alpha_post(), cfg.alpha)
+    run.alpha_final[lv] = alpha
+    wts = replace(wts, alpha=alpha)
+    state, d, log = solve_level(problem, state, wts, cfg.final_iterations, level=lv,
+                                frames=frames, bar=run.bar, log=log)
+    return state, d, log, wts
 
 
 def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> DepthResult:
@@ -786,6 +903,9 @@ def _output(run: _Run, state, logs, accepted_frac: float, t_start: float) -> Dep
                       + run.timings.get("uncertainty_sweep_seconds", 0.0),
                       uncertainty_noise_var=unc.noise_var,
                       uncertainty_log_scale_sigma=unc.log_scale_sigma)
+    if run.alpha_final:
+        extras["final_alpha"] = run.alpha_final[min(run.alpha_final)]
+        extras["final_alpha_by_level"] = {int(k): float(v) for k, v in run.alpha_final.items()}
     if run.rolling_kept is not None:
         extras["rolling_shutter_kept"] = run.rolling_kept
     if run.poses.rolling is not None:
@@ -828,13 +948,13 @@ def _uncertainty(run: _Run, state: LevelState):
     st = run.search_stats or {}
     swept = bool(st) and run.search_lv is not None
     shape = run.plan.shapes[lv]
-    active = None
-    if swept:
-        active = (st["active"] if run.search_lv == lv
-                  else _resize(st["active"].astype(np.float32), shape) > 0.5)
+    active = _active_on(run, lv)
     share = state.c0 if state.c0 is not None else np.ones_like(z)
-    lidar_var = (unc.lidar_noise_var(z, run.z_lidar(lv), share, active)
-                 if cfg.use_offsets and cfg.lidar_init == "zavg" else None)
+    lidar_var = None
+    if cfg.use_offsets and cfg.lidar_init == "zavg":
+        # measured before the final LiDAR-weighted solve where that ran
+        lidar_var = (run.lidar_var if run.alpha_final
+                     else _lidar_noise(run, z, share, lv)[0])
     # one LiDAR error is shared by the pixels of its blur footprint (2 pi sigma^2
     # depth-grid cells, sigma its measured edge blur), not drawn per cell
     blur = edge_blur_sigma_px(run.zlow)

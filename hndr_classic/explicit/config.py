@@ -220,6 +220,18 @@ class ClassicConfig:
         depth and the stored poses) and, with ``refine_poses``, again at the
         pose level after its first depth solve
         (:mod:`~hndr_classic.explicit.brightness`).
+    lidar_weight_final : str
+        ``"measured"``: after the pose rounds the LiDAR term is weighted by its
+        likelihood, ``alpha' = sigma_e^2 / (Q_eff sigma_L^2 n)`` from the measured
+        photometric noise, the measured phone-depth error and its blur footprint
+        (never below ``alpha``), so that where the images barely constrain the depth
+        it stays with the phone depth: the pose level is solved once more if it is
+        the finest, finer levels use the weight in their own solves
+        (``hndr_classic.explicit.api._lidar_likelihood``). ``"alpha"``: ``alpha``
+        throughout (the behaviour before; the paper's weight).
+    final_iterations : int
+        Gauss-Newton iterations of that extra solve (0 turns the stage off, as
+        ``"alpha"``).
     lidar_scale_sigma : float
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
@@ -372,6 +384,8 @@ class ClassicConfig:
     pose_blur_px: float = 2.0
     pose_research: bool = True
     brightness: str = "affine"
+    lidar_weight_final: str = "measured"
+    final_iterations: int = 2
     lidar_scale_sigma: float = 0.01
     pose_gauge: str = "scale_gamma"
     uncertainty: bool = True
@@ -409,6 +423,7 @@ _CHOICES = {
     "pose_gauge": ("scale", "scale_gamma"),
     "rolling_shutter_decision": ("after_pose_round", "coarse"),
     "brightness": ("affine", "gain", "none"),
+    "lidar_weight_final": ("measured", "alpha"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",
@@ -423,7 +438,7 @@ _MIN_INT = {"min_level_width": 8, "search_max_width": 8, "max_levels": 1, "cg_ma
             "search_candidates": 3, "search_frames": 1, "border_px": 0, "search_shift_px": 0,
             "exact_sampling_max_pixels": 0, "fine_level_pixels": 0, "pose_iterations": 1,
             "pose_max_level_pixels": 0, "pose_refit_iterations": 0,
-            "pose_rounds": 1, "uncertainty_samples": 1, "uncertainty_max_pixels": 64,
+            "pose_rounds": 1, "uncertainty_samples": 1, "final_iterations": 0, "uncertainty_max_pixels": 64,
             "readout_iterations": 0, "velocity_iterations": 0, "velocity_window": 1}
 
 #: Upper bounds: beyond them a value is a typo or an attack (iterations 1e9, a patch
@@ -442,7 +457,7 @@ _MAX = {"patch_size": 63, "search_patch_size": 63, "patch_sigma": 100.0,
         "exact_sampling_max_pixels": 1_000_000_000, "depth_min_m": 100.0,
         "pose_sigma_rot_deg": 10.0, "pose_sigma_abs_mm": 100.0, "pose_sigma_rel": 1.0,
         "pose_robust_k": 1e6, "pose_iterations": 100, "pose_max_level_pixels": 1_000_000_000,
-        "pose_refit_iterations": 1000, "pose_rounds": 20, "pose_blur_px": 20.0,
+        "pose_refit_iterations": 1000, "pose_rounds": 20, "final_iterations": 1000, "pose_blur_px": 20.0,
         "search_window_sigmas": 100.0,
         "lidar_scale_sigma": 1.0, "uncertainty_samples": 4096,
         "uncertainty_max_pixels": 1_000_000_000,

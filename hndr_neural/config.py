@@ -476,13 +476,20 @@ def quick_config() -> NeuralConfig:
     """For tests and the demo: minutes on 2 CPU cores at 480x360 with 30 frames.
 
     Same model, step and loss as ``paper``; fewer epochs with a larger learning rate
-    and faster decay so most of the paper's total step size is covered.
+    and faster decay so most of the paper's total step size is covered. Pose
+    refinement is on (``train.refine_poses``, with its scale gauge): stored poses
+    are never exact, and with realistic tracking error the stored path's scale
+    error went straight into the depth without it (480x360, seed 11: relief 10.8,
+    tabletop 16.4, motorcycle 14.7 mm against 1.4, 13.3, 9.7 mm with it; with exact
+    poses it costs 3-12 %, docs/neural-solver.md). ``paper`` and ``official`` keep
+    the paper's trusted poses.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30
     cfg.train.lr = 5e-4
     cfg.train.lr_decay = 0.95
     cfg.train.num_samples = 4096
+    cfg.train.refine_poses = True
     return cfg
 
 

@@ -245,8 +245,8 @@ def test_refine_poses_writes_refined_relative_poses(bundle):
     assert (dt <= 5 * np.sqrt(3) * sig).all()                 # and stayed in the prior
     np.testing.assert_allclose(T[:, :3, :3] @ T[:, :3, :3].transpose(0, 2, 1),
                                np.broadcast_to(np.eye(3), (bundle.num_frames, 3, 3)), atol=1e-9)
-    off = refine_neural(bundle, RefineRequest(preset="quick", overrides={**FAST, "epochs": 1},
-                                              progress=False))
+    off = refine_neural(bundle, RefineRequest(preset="quick", overrides={
+        **FAST, "epochs": 1, "refine_poses": False}, progress=False))
     assert off.T_qry_from_ref is None  # hndr refine then writes the stored poses
 
 

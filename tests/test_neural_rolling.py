@@ -104,7 +104,8 @@ def small(tmp_path_factory):
 
 
 def _step_loss(bundle, overrides, with_rolling=True):
-    cfg = load_config("quick", overrides={**FAST, **overrides})
+    # the rolling model's own gradients (pose corrections are tested elsewhere)
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": False, **overrides})
     data = build_frame_data(bundle, [1, 2, 3])
     if with_rolling:
         t = cfg.train

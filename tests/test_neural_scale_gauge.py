@@ -163,7 +163,8 @@ def test_gauge_config_validation():
         load_config("quick", overrides={"gauge_pixels": 3})
     with pytest.raises(ConfigError, match="train.pose_sigma_t_frac"):
         load_config("quick", overrides={"refine_poses": True, "pose_sigma_t_frac": 0.0})
-    assert load_config("quick", overrides={"pose_sigma_t_frac": 0.0}).train.pose_sigma_t_frac == 0
+    assert load_config("quick", overrides={"refine_poses": False, "pose_sigma_t_frac": 0.0}
+                       ).train.pose_sigma_t_frac == 0
 
 
 def test_resume_with_gauge_restores_the_path_scale(bundle, tmp_path):

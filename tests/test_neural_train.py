@@ -43,7 +43,8 @@ def small_bundle(tmp_path_factory):
 
 
 def test_shapes_and_gradient_flow(small_bundle):
-    cfg = load_config("quick", overrides=FAST)
+    # the MLP's own parameters (pose corrections: tests/test_neural_official.py)
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": False})
     data = build_frame_data(small_bundle, [1, 2, 3])
     assert data.images.dtype == torch.uint8 and data.images.shape == (4, 48 * 36, 3)
     tr = Trainer(data, cfg, progress=False)
@@ -89,7 +90,7 @@ def test_identity_pose_leaves_depth_unchanged(tmp_path):
                        identity=True, lidar_noise_m=0.0, seed=0)
     b = load_bundle(path)
     assert photometric_error(b, b.gt_depth).mae < 1e-4
-    cfg = load_config("quick", overrides={**FAST, "epochs": 4})
+    cfg = load_config("quick", overrides={**FAST, "epochs": 4, "refine_poses": False})
     tr = Trainer(build_frame_data(b, [1, 2, 3]), cfg, progress=False)
     z0 = z_avg(b)
     _, _, off0 = tr.reconstruct(z0)

@@ -779,6 +779,14 @@ def _active_on(run: _Run, lv: int) -> np.ndarray | None:
     return _resize(st["active"].astype(np.float32), run.plan.shapes[lv]) > 0.5
 
 
+def _phone_depth_blur_px(run: _Run) -> float:
+    """The phone depth's measured edge blur on its own grid
+    (:func:`~hndr_classic.lidar.edge_blur_sigma_px`; 2 depth pixels where it has no
+    depth edge to measure it on)."""
+    blur = edge_blur_sigma_px(run.zlow)
+    return 2.0 if blur is None else blur
+
+
 def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> tuple[float | None, float]:
     """The phone depth's measured error variance (m^2, ``None`` where too few pixels
     are photometric, :func:`~.uncertainty.lidar_noise_var`) and the number of level-``lv``
@@ -787,8 +795,7 @@ def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> tuple[
     from hndr_classic.explicit import uncertainty as unc
 
     var = unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv))
-    blur = edge_blur_sigma_px(run.zlow)
-    blur = 2.0 if blur is None else blur
+    blur = _phone_depth_blur_px(run)
     return var, 2.0 * np.pi * blur ** 2 * z.size / run.zlow.size
 
 
@@ -798,8 +805,7 @@ def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: 
     footprint."""
     assert run.lidar_var is not None
     q_eff = n_frames / (1.0 + (n_frames - 1) * run.lidar_rho)
-    blur = edge_blur_sigma_px(run.zlow)
-    blur = 2.0 if blur is None else blur
+    blur = _phone_depth_blur_px(run)
     cells = max(2.0 * np.pi * blur ** 2 * level_pixels / run.zlow.size, 1.0)
     return noise_var / (q_eff * max(run.lidar_var, 1e-12) * cells)
 
@@ -957,8 +963,7 @@ def _uncertainty(run: _Run, state: LevelState):
                      else _lidar_noise(run, z, share, lv)[0])
     # one LiDAR error is shared by the pixels of its blur footprint (2 pi sigma^2
     # depth-grid cells, sigma its measured edge blur), not drawn per cell
-    blur = edge_blur_sigma_px(run.zlow)
-    blur = 2.0 if blur is None else blur
+    blur = _phone_depth_blur_px(run)
     cells = 2.0 * np.pi * blur ** 2
     tie = None
     if swept:

@@ -11,6 +11,7 @@ Usage::
 
     python compare/scripts/generator_stress.py --out /tmp/stress [--scenes relief,tabletop]
         [--seed 57] [--frames 30] [--variants default,lidar_blur_px=5,...] [--json FILE]
+        [--config overrides.json]
 
 Every bundle carries the default realistic tracking error unless a variant changes it.
 Outputs (bundles, depth files, the JSON table) go under ``--out`` only.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -69,7 +71,7 @@ def run_one(scene: str, variant: str, args, out: Path) -> dict:
     if gt is None:
         raise SystemExit(f"{path}: the synthetic bundle has no gt_depth")
     t0 = time.perf_counter()
-    res = refine_classic(bundle, RefineRequest(progress=False))
+    res = refine_classic(bundle, RefineRequest(progress=False, overrides=args.overrides))
     seconds = time.perf_counter() - t0
     m_z = depth_metrics(z_avg(bundle), gt)
     m_c = depth_metrics(res.depth, gt)
@@ -87,7 +89,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=57, help="a seed no default was chosen on")
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--json", default=None, help="table as JSON (default OUT/stress.json)")
+    p.add_argument("--config", default=None,
+                   help="JSON object of classic config fields (e.g. an ablation's overrides)")
     args = p.parse_args(argv)
+    args.overrides = {}
+    if args.config:
+        from hndr_classic.explicit.config import load_config
+
+        args.overrides = json.loads(Path(args.config).read_text())
+        load_config(overrides=args.overrides)  # fail before rendering anything
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]

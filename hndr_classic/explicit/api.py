@@ -787,27 +787,31 @@ def _phone_depth_blur_px(run: _Run) -> float:
     return 2.0 if blur is None else blur
 
 
-def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> tuple[float | None, float]:
-    """The phone depth's measured error variance (m^2, ``None`` where too few pixels
-    are photometric, :func:`~.uncertainty.lidar_noise_var`) and the number of level-``lv``
-    pixels that share one phone-depth error: its blur footprint, ``2 pi sigma_b^2``
-    depth cells with ``sigma_b`` the measured edge blur."""
+def _footprint_pixels(run: _Run, level_pixels: int) -> float:
+    """Pixels of a level of ``level_pixels`` that share one phone-depth error: its blur
+    footprint, ``2 pi sigma_b^2`` depth cells (``sigma_b`` the measured edge blur)."""
+    return 2.0 * np.pi * _phone_depth_blur_px(run) ** 2 * level_pixels / run.zlow.size
+
+
+def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> float | None:
+    """The phone depth's measured error variance on level ``lv`` (m^2; ``None`` where
+    too few pixels are photometric, :func:`~.uncertainty.lidar_noise_var`)."""
     from hndr_classic.explicit import uncertainty as unc
 
-    var = unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv))
-    blur = _phone_depth_blur_px(run)
-    return var, 2.0 * np.pi * blur ** 2 * z.size / run.zlow.size
+    return unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv))
 
 
-def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int) -> float:
-    """``alpha' = tau / (a sigma_L^2 n) = sigma_e^2 / (Q_eff sigma_L^2 n)`` on a level
-    (:meth:`~.uncertainty.LevelSystem.alpha_post`), ``n`` the level pixels of one blur
-    footprint."""
+def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int,
+                      area: float) -> float:
+    """The LiDAR weight on a level, :func:`~.uncertainty.likelihood_alpha` with the
+    phone-depth error and frame correlation measured after the pose rounds, never
+    below ``alpha``."""
+    from hndr_classic.explicit import uncertainty as unc
+
     assert run.lidar_var is not None
-    q_eff = n_frames / (1.0 + (n_frames - 1) * run.lidar_rho)
-    blur = _phone_depth_blur_px(run)
-    cells = max(2.0 * np.pi * blur ** 2 * level_pixels / run.zlow.size, 1.0)
-    return noise_var / (q_eff * max(run.lidar_var, 1e-12) * cells)
+    a = unc.likelihood_alpha(noise_var, n_frames, run.lidar_rho, run.lidar_var,
+                             _footprint_pixels(run, level_pixels), area)
+    return max(a, run.cfg.alpha)
 
 
 def _likelihood_weights(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int,
@@ -818,9 +822,8 @@ def _likelihood_weights(run: _Run, problem: LevelProblem, wts: LevelWeights, lv:
     first pass would make)."""
     if problem.s2 is None:
         problem.calibrate_scale(state.depth(), [problem.frames[k] for k in idx])
-    a = _alpha_likelihood(run, pose_step.residual_variance(problem), len(idx),
-                          int(np.prod(problem.shape)))
-    alpha = max(a, run.cfg.alpha)
+    alpha = _alpha_likelihood(run, pose_step.residual_variance(problem), len(idx),
+                              int(np.prod(problem.shape)), problem.area)
     run.alpha_final[lv] = alpha
     return replace(wts, alpha=alpha)
 
@@ -833,7 +836,7 @@ def _lidar_likelihood(run: _Run, problem: LevelProblem, wts: LevelWeights, d, id
     ``alpha`` is a regularisation weight; against the measured photometric noise it
     would mean a phone-depth error of ~10 cm. Read as a negative log-likelihood the
     objective's LiDAR term is ``alpha' = tau / (a sigma_L^2 n)``
-    (:meth:`~.uncertainty.LevelSystem.alpha_post`): ``tau = a sigma_e^2 / Q_eff`` the
+    (:func:`~.uncertainty.likelihood_alpha`): ``tau = a sigma_e^2 / Q_eff`` the
     measured photometric temperature, ``sigma_L^2`` the phone depth's error measured
     where the depth is photometric and ``n`` the pixels of its blur footprint, which
     share one error. Where the images hardly constrain the depth (millimetre relief
@@ -850,21 +853,18 @@ def _lidar_likelihood(run: _Run, problem: LevelProblem, wts: LevelWeights, d, id
     cfg = run.cfg
     z = state.depth()
     share = state.c0 if state.c0 is not None else np.ones_like(z)
-    var, cells = _lidar_noise(run, z, share, lv)
+    var = _lidar_noise(run, z, share, lv)
     if var is None:
         return state, d, log, wts
     frames = [problem.frames[k] for k in idx]
     run.lidar_rho = unc.frame_residual_correlation(problem, z.astype(np.float32), frames)
     run.lidar_var = var
     run.timings["final_lidar_sigma_mm"] = float(np.sqrt(var) * 1e3)
-    if lv != 0 or cfg.final_iterations == 0:
+    if lv != 0:   # the finer levels take the weight in their own solves
         return state, d, log, wts
-    assert wts.wx is not None and wts.wy is not None  # set by _level_weights
-    system = unc.LevelSystem(H=d.H, c=state.c, raw_energy=d.raw_energy, photo_mask=problem.mask,
-                             alpha=wts.alpha, area=problem.area, lam=wts.lam, wx=wts.wx,
-                             wy=wts.wy, n_frames=len(idx), rho=run.lidar_rho, lidar_var=var,
-                             pixels_per_cell=cells)
-    alpha = max(system.alpha_post(), cfg.alpha)
+    # the noise of the solved level, as depth_std measures it
+    noise = unc.measured_noise_var(d.H, d.raw_energy, problem.mask)
+    alpha = _alpha_likelihood(run, noise, len(idx), z.size, problem.area)
     run.alpha_final[lv] = alpha
     wts = replace(wts, alpha=alpha)
     state, d, log = solve_level(problem, state, wts, cfg.final_iterations, level=lv,
@@ -959,12 +959,8 @@ def _uncertainty(run: _Run, state: LevelState):
     lidar_var = None
     if cfg.use_offsets and cfg.lidar_init == "zavg":
         # measured before the final LiDAR-weighted solve where that ran
-        lidar_var = (run.lidar_var if run.alpha_final
-                     else _lidar_noise(run, z, share, lv)[0])
-    # one LiDAR error is shared by the pixels of its blur footprint (2 pi sigma^2
-    # depth-grid cells, sigma its measured edge blur), not drawn per cell
+        lidar_var = run.lidar_var if run.alpha_final else _lidar_noise(run, z, share, lv)
     blur = _phone_depth_blur_px(run)
-    cells = 2.0 * np.pi * blur ** 2
     tie = None
     if swept:
         assert active is not None
@@ -975,7 +971,8 @@ def _uncertainty(run: _Run, state: LevelState):
     for s_ in (fine, coarse):
         if s_ is not None:
             s_.lidar_var = lidar_var
-            s_.pixels_per_cell = cells * s_.H.size / run.zlow.size
+            # one LiDAR error is shared by the pixels of its blur footprint
+            s_.pixels_per_cell = _footprint_pixels(run, s_.H.size)
     if cfg.refine_poses and run.poses.scale_history:
         # each application of the gauge leaves the stored path this share of the scale
         wl, wp = cfg.lidar_scale_sigma ** -2, cfg.pose_sigma_rel ** -2

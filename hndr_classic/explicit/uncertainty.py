@@ -298,6 +298,36 @@ class DepthUncertainty:
         return np.sqrt(self.var_photo + self.var_scale + self.var_tie)
 
 
+def measured_noise_var(H: np.ndarray, raw_energy: np.ndarray, photo_mask: np.ndarray) -> float:
+    """``sigma_e^2``: the median frame-averaged patch MSE where the data count
+    (``photo_mask``, positive curvature ``H``, finite energy); all (h, w) arrays."""
+    ok = photo_mask & (H > 0) & np.isfinite(raw_energy)
+    return max(float(np.median(raw_energy[ok])) if ok.any() else 1e-6, 1e-12)
+
+
+def effective_frames(n_frames: int, rho: float) -> float:
+    """Kish's ``Q_eff = Q / (1 + (Q - 1) rho)`` for ``Q`` frames of mean score
+    correlation ``rho`` (:func:`frame_residual_correlation`)."""
+    q = max(n_frames, 1)
+    return q / (1.0 + (q - 1) * rho)
+
+
+def likelihood_alpha(noise_var: float, n_frames: int, rho: float, lidar_var: float,
+                     pixels_per_cell: float, area: float = 1.0) -> float:
+    """The LiDAR weight that makes the objective's LiDAR term its likelihood.
+
+    ``alpha`` of the objective is a regularisation weight, not a noise model:
+    against patch MSEs of ~1e-4 it implies a LiDAR error of ~10 cm. With a measured
+    LiDAR variance ``s_L^2`` (m^2) the LiDAR term read as a likelihood is
+    ``tau^-1 a alpha' = 1 / (s_L^2 n)`` per pixel (the ``n = pixels_per_cell`` pixels
+    of the phone depth's blur footprint share one LiDAR error), so
+    ``alpha' = tau / (a s_L^2 n)`` with ``tau = a sigma_e^2 / Q_eff``; ``area`` (``a``)
+    cancels.
+    """
+    tau = area * noise_var / effective_frames(n_frames, rho)
+    return tau / (area * max(lidar_var, 1e-12) * max(pixels_per_cell, 1.0))
+
+
 @dataclass
 class LevelSystem:
     """What the Laplace approximation needs of one solved level.
@@ -337,29 +367,20 @@ class LevelSystem:
     pixels_per_cell: float = 1.0
 
     def noise_var(self) -> float:
-        """``sigma_e^2``: the median frame-averaged patch MSE where the data count."""
-        ok = self.photo_mask & (self.H > 0) & np.isfinite(self.raw_energy)
-        return max(float(np.median(self.raw_energy[ok])) if ok.any() else 1e-6, 1e-12)
+        """``sigma_e^2`` (:func:`measured_noise_var`)."""
+        return measured_noise_var(self.H, self.raw_energy, self.photo_mask)
 
     def tau(self) -> float:
-        """``a sigma_e^2 / Q_eff``, ``Q_eff = Q / (1 + (Q - 1) rho)`` (Kish)."""
-        q = max(self.n_frames, 1)
-        q_eff = q / (1.0 + (q - 1) * self.rho)
-        return self.area * self.noise_var() / q_eff
+        """``a sigma_e^2 / Q_eff`` (:func:`effective_frames`)."""
+        return self.area * self.noise_var() / effective_frames(self.n_frames, self.rho)
 
     def alpha_post(self) -> float:
-        """The LiDAR weight of the posterior.
-
-        ``alpha`` of the objective is a regularisation weight, not a noise model:
-        against patch MSEs of ~1e-4 it implies a LiDAR error of ~10 cm. With a
-        measured LiDAR variance ``s_L^2`` the LiDAR term is replaced by its
-        likelihood, ``tau^-1 a alpha' = 1 / (s_L^2 n)`` per pixel (the ``n`` pixels of
-        the phone depth's blur footprint share one LiDAR error):
-        ``alpha' = tau / (a s_L^2 n)``.
-        """
+        """The LiDAR weight of the posterior: :func:`likelihood_alpha` with the
+        measured LiDAR variance, the objective's ``alpha`` without one."""
         if self.lidar_var is None:
             return self.alpha
-        return self.tau() / (self.area * max(self.lidar_var, 1e-12) * max(self.pixels_per_cell, 1.0))
+        return likelihood_alpha(self.noise_var(), self.n_frames, self.rho, self.lidar_var,
+                                self.pixels_per_cell, self.area)
 
     def diag(self) -> np.ndarray:
         """Diagonal of the ``dz`` system (:func:`~.solver.gn_step` without damping)."""

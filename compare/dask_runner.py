@@ -56,6 +56,8 @@ def job_from_dict(d: dict):
     d = dict(d)
     d["frames"] = tuple(d["frames"]) if d["frames"] is not None else None
     d["overrides"] = tuple(tuple(kv) for kv in d["overrides"])
+    if d.get("gt_range_m") is not None:
+        d["gt_range_m"] = tuple(d["gt_range_m"])
     return Job(**d)
 
 

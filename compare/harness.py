@@ -71,6 +71,10 @@ class Job:
         Which ablation this run belongs to (``None`` for the main comparison).
     variant : str, optional
         Human-readable ablation setting, e.g. ``"every 4th"`` or ``"K=5"``.
+    gt_range_m : (float, float), optional
+        True depths the GT metrics count (default 0.15-0.65 m). Not part of the
+        cache key: it changes the scoring, not the result, so a cached run is
+        re-scored (:meth:`Harness.run`), not re-run.
     """
 
     bundle: str
@@ -84,6 +88,7 @@ class Job:
     device: str | None = None
     ablation: str | None = None
     variant: str | None = None
+    gt_range_m: tuple[float, float] | None = None
 
     def request_dict(self) -> dict:
         """The parts of the request that change the result (the cache key)."""
@@ -270,7 +275,8 @@ def execute_job(job: Job, out_npz: str, eval_frames=None, show_progress: bool = 
     peak = _peak_rss_mb()  # before evaluation, which is not the method's memory
     save_result(out_npz, result)
     metrics = evaluate_depth(bundle, result.depth, frames=eval_frames,
-                             depth_std=getattr(result, "depth_std", None))
+                             depth_std=getattr(result, "depth_std", None),
+                             gt_range_m=job.gt_range_m)
     return {
         "status": OK,
         **metrics,
@@ -384,6 +390,9 @@ class CompareOptions:
         Run the jobs on a Dask LocalCluster of this many worker processes.
     scheduler : str, optional
         Run the jobs on the Dask cluster of this scheduler address.
+    gt_range_m : (float, float), optional
+        True depths (m) the GT metrics, tables and report count (default 0.15-0.65 m,
+        the synthetic scenes' range; ``hndr compare --gt-range``).
     """
 
     methods: list[str] = field(default_factory=lambda: ["zavg", "classic", "neural"])
@@ -398,6 +407,7 @@ class CompareOptions:
     method_overrides: dict = field(default_factory=dict)
     workers: int | None = None
     scheduler: str | None = None
+    gt_range_m: tuple[float, float] | None = None
 
 
 def resolve_methods(names) -> tuple[dict[str, str], dict[str, str]]:
@@ -533,6 +543,10 @@ class Harness:
         self._ran: set[str] = set()  # ids run in this session (--force runs each once)
         self.results.setdefault("main", {})
         self.results.setdefault("ablations", {})
+        from compare.commands.bundle_tools import gt_range_of
+
+        # the report's maps and region tables count the pixels the records' metrics do
+        self.results["gt_range_m"] = list(gt_range_of(options.gt_range_m))
 
     def save(self) -> None:
         write_json(self.out_dir / "results.json", self.results)
@@ -619,6 +633,8 @@ class Harness:
             seen.add(jid)
             if (self.options.force and jid not in self._ran) or not self.is_done(j):
                 todo.append(j)
+            else:
+                self._rescore(j)
         if self.options.workers is not None or self.options.scheduler is not None:
             self._run_dask(todo)
             return [self.job_id(j) for j in jobs]
@@ -635,6 +651,29 @@ class Harness:
             self._run_one(job)
             self._ran.add(self.job_id(job))
         return [self.job_id(j) for j in jobs]
+
+    def _rescore(self, job: Job) -> None:
+        """Re-score a cached run whose GT metrics counted another depth range (the
+        depth file is kept, so only the GT metrics are recomputed, not the PE)."""
+        from compare.commands.bundle_tools import gt_depth_metrics, gt_range_of
+        from hndr_classic.bundle import load_bundle
+        from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
+        from hndr_classic.result import load_depth_file, load_depth_std
+
+        rec = self.results["runs"][self.job_id(job)]
+        if rec.get("status") != OK or "gt_mae_mm" not in rec:
+            return
+        want = gt_range_of(job.gt_range_m)
+        had = (rec.get("gt_min_depth_m", GT_MIN_DEPTH_M), rec.get("gt_max_depth_m", GT_MAX_DEPTH_M))
+        if tuple(map(float, had)) == want:
+            return
+        depth_path = self.out_dir / rec["depth_path"]
+        depth = load_depth_file(depth_path)
+        depth_std = load_depth_std(depth_path, depth.shape)
+        with load_bundle(job.bundle, warn=False) as bundle:
+            rec.update(gt_depth_metrics(bundle, depth, depth_std=depth_std, gt_range_m=want))
+        rec["rescored_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        self.save()
 
     def _run_dask(self, todo: list[Job]) -> None:
         from compare import dask_runner
@@ -691,7 +730,7 @@ def main_jobs(bundle_paths, keys, targets: dict[str, str], options: CompareOptio
     frames = tuple(options.frames) if options.frames is not None else None
     return [
         Job(str(p), k, m, t, frames=frames, preset=options.preset, seed=options.seed,
-            device=options.device,
+            device=options.device, gt_range_m=options.gt_range_m,
             overrides=tuple(sorted(options.method_overrides.get(m, {}).items())))
         for p, k in zip(bundle_paths, keys) for m, t in targets.items()
     ]

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from compare.harness import OK, main_record
+from compare.tables import gt_range_m
 from hndr_classic.atomic import atomic_open, atomic_path
 
 #: Reference-image gradient magnitude (grey levels / px) from which a pixel is textured.
@@ -473,12 +474,15 @@ def reliability_curve(err: np.ndarray, sigma: np.ndarray, levels=RELIABILITY_LEV
 
 
 def uncertainty_section(figs_dir: Path, bundle: str, depth: np.ndarray, sigma: np.ndarray,
-                        gt: np.ndarray, label: str) -> tuple[list[str], list[str]]:
-    """HTML parts and figures (relative paths) of one method's ``depth_std``."""
+                        gt: np.ndarray, label: str,
+                        gt_range: tuple[float, float] | None = None) -> tuple[list[str], list[str]]:
+    """HTML parts and figures (relative paths) of one method's ``depth_std``; the
+    pixels counted are those of ``evaluation_mask(gt, *gt_range)`` (default range)."""
     from hndr_classic.metrics import evaluation_mask, near_depth_edge, uncertainty_metrics
 
-    valid = evaluation_mask(gt) & np.isfinite(depth) & (sigma > 0)
-    unc = uncertainty_metrics(depth, sigma, gt)
+    counted = evaluation_mask(gt, *gt_range) if gt_range is not None else evaluation_mask(gt)
+    valid = counted & np.isfinite(depth) & (sigma > 0)
+    unc = uncertainty_metrics(depth, sigma, gt, mask=counted)
     err = depth - gt
     near = near_depth_edge(gt)
     parts = [f"<h3>Uncertainty ({html.escape(label)})</h3>",
@@ -578,7 +582,7 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     from hndr_classic.metrics import GT_BORDER_PX, evaluation_mask
 
     if gt is not None:
-        valid = evaluation_mask(gt)
+        valid = evaluation_mask(gt, *gt_range_m(results))
     else:
         valid = np.zeros(image.shape[:2], bool)
         valid[GT_BORDER_PX:-GT_BORDER_PX, GT_BORDER_PX:-GT_BORDER_PX] = True
@@ -618,7 +622,8 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     # Error bars, where a method gave them and the truth can check them.
     if gt is not None:
         for m, sig in sigmas.items():
-            p_, f_ = uncertainty_section(figs_dir, bundle, depths[m], sig, gt, m)
+            p_, f_ = uncertainty_section(figs_dir, bundle, depths[m], sig, gt, m,
+                                         gt_range_m(results))
             parts.extend(p_)
             figs.extend(f_)
     # Where they disagree.
@@ -679,7 +684,7 @@ def _bundle_regions(results: dict, bundle: str, cache: dict):
         if gt is None:
             cache[bundle] = None
         else:
-            valid = evaluation_mask(gt)
+            valid = evaluation_mask(gt, *gt_range_m(results))
             tex, near = texture_mask(image), depth_edge_mask(gt)
             cache[bundle] = (gt, {"textured": tex & valid, "textureless": ~tex & valid,
                                   "near edges": near & valid})

@@ -225,6 +225,20 @@ def ablation_table(results: dict, name: str) -> list[str]:
     return lines
 
 
+def gt_range_m(results: dict) -> tuple[float, float]:
+    """The true depths (m) a comparison's GT metrics count (``results["gt_range_m"]``,
+    absent in results written before it existed: the default)."""
+    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
+
+    lo, hi = results.get("gt_range_m") or (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    return float(lo), float(hi)
+
+
+def _gt_range_text(results: dict) -> str:
+    lo, hi = gt_range_m(results)
+    return f"true depth {lo:g}-{hi:g} m"
+
+
 def render_table_md(results: dict) -> str:
     """The whole ``table.md`` as a string."""
     from compare.ablations import ABLATIONS
@@ -246,9 +260,9 @@ def render_table_md(results: dict) -> str:
     if gt:
         out += ["", "## Ground-truth depth error", "",
                 "Each cell is mean absolute / root mean squared depth error in mm against "
-                "the bundle's `gt_depth` over every valid ground-truth pixel (0.15-0.65 m, "
-                "16 px border excluded; undefined predictions filled with Z_avg and "
-                "counted; bold as above).", ""] + gt
+                "the bundle's `gt_depth` over every valid ground-truth pixel "
+                f"({_gt_range_text(results)}, 16 px border excluded; undefined predictions "
+                "filled with Z_avg and counted; bold as above).", ""] + gt
     out += ["", "## Coverage", "", "Share of pixels the method defined: reference pixels "
             f"(PE) / valid ground-truth pixels (GT); {FLAG} below "
             f"{100 * COVERAGE_FLAG:.0f} %.", ""] + coverage_table(results)

@@ -49,6 +49,40 @@ def evaluation_mask(
     return mask
 
 
+def gt_range_share(
+    gt_depth: np.ndarray,
+    min_depth: float = GT_MIN_DEPTH_M,
+    max_depth: float = GT_MAX_DEPTH_M,
+    border: int = GT_BORDER_PX,
+) -> float:
+    """Fraction of the valid ground-truth pixels that a depth range keeps.
+
+    Parameters
+    ----------
+    gt_depth : (H, W) array
+        Truth, metres; non-finite or non-positive pixels are not valid.
+    min_depth, max_depth : float
+        Metres.
+    border : int
+        Pixels excluded at each image edge (from both counts).
+
+    Returns
+    -------
+    share : float
+        ``|evaluation_mask| / |valid pixels outside the border|``; 0 when no pixel is
+        valid. A scene whose depths lie beyond the default 0.15-0.65 m (a room, a
+        facade) scores near 0: its metrics would describe a sliver of the image.
+    """
+    gt = np.asarray(gt_depth)
+    valid = evaluation_mask(gt, 0.0, np.inf, border)
+    with np.errstate(invalid="ignore"):
+        valid &= gt > 0
+    n = int(valid.sum())
+    if n == 0:
+        return 0.0
+    return float(evaluation_mask(gt, min_depth, max_depth, border)[valid].sum() / n)
+
+
 def depth_metrics(
     depth: np.ndarray,
     gt_depth: np.ndarray,
@@ -92,7 +126,8 @@ def depth_metrics(
     mask = mask & np.isfinite(gt)
     n = int(mask.sum())
     if n == 0:
-        raise HndrError("gt_depth: no pixel inside the evaluation range 0.15-0.65 m")
+        raise HndrError("gt_depth: no valid pixel in the evaluation mask (by default the "
+                        f"true depths {GT_MIN_DEPTH_M}-{GT_MAX_DEPTH_M} m; set another range)")
     with np.errstate(invalid="ignore"):
         covered = np.isfinite(depth) & (depth > 0)
     if fill is None:

@@ -306,3 +306,20 @@ def test_inspect_pose_only_bundle(capsys, tmp_path, scale):
     assert info["cx"] == pytest.approx((W - 1) - K_l[1, 2], abs=1e-3)
     assert info["cy"] == pytest.approx(K_l[0, 2], abs=1e-3)
     assert info["max_baseline_mm"] == pytest.approx(4.0, abs=1e-3)
+
+
+def test_evaluate_warns_when_the_gt_range_keeps_little(capsys, scene_bundle, tmp_path):
+    """A range that leaves out most true depths still scores, with a warning naming it."""
+    import warnings
+
+    from compare.commands.bundle_tools import GtRangeWarning, gt_depth_metrics
+
+    gt = scene_bundle.gt_depth
+    lo, hi = (float(q) for q in np.quantile(gt[np.isfinite(gt)], [0.45, 0.55]))
+    with pytest.warns(GtRangeWarning, match="gt range"):
+        m = gt_depth_metrics(scene_bundle, gt.copy(), gt_range_m=(lo, hi))
+    assert m["gt_range_share"] < 0.5 and m["gt_mae_mm"] == pytest.approx(0.0, abs=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        full = gt_depth_metrics(scene_bundle, gt.copy(), gt_range_m=(0.01, 100.0))
+    assert full["gt_range_share"] == 1.0

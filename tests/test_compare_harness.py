@@ -223,3 +223,43 @@ def test_timeout_stops_a_run(bundle, tmp_path):
     rec = run_isolated(Job(str(bundle), "tiny", "sleepy", "compare_fakes:sleepy_solver"),
                        str(tmp_path / "s.npz"), timeout_s=3)
     assert rec["status"] == "failed" and "timed out after 3 s" in rec["error"]
+
+
+def test_gt_range_rescores_cached_runs_without_rerunning(bundle, tmp_path, fake_registry):
+    """``--gt-range`` changes which true depths count: a cached run is re-scored from
+    its depth file (same run, new GT metrics), the table says which range, and the
+    numbers are those of the hand-built mask."""
+    from hndr_classic.bundle import load_bundle
+
+    opts = CompareOptions(methods=["zavg", "fake"], progress=False)
+    first = run_compare([bundle], tmp_path, opts, report=False)
+    rec0 = {m: dict(main_record(first, "tiny", m)) for m in ("zavg", "fake")}
+    assert (rec0["zavg"]["gt_min_depth_m"], rec0["zavg"]["gt_max_depth_m"]) == (0.15, 0.65)
+    with load_bundle(bundle, warn=False) as b:
+        gt = b.gt_depth.astype(np.float64)
+    inner = np.zeros(gt.shape, bool)
+    inner[16:-16, 16:-16] = True
+    lo, hi = (float(q) for q in np.quantile(gt[inner], [0.1, 0.75]))
+    opts.gt_range_m = (lo, hi)
+    second = run_compare([bundle], tmp_path, opts, report=False)
+    mask = inner & (gt >= lo) & (gt <= hi)
+    assert 0 < mask.sum() < inner.sum()
+    for m in ("zavg", "fake"):
+        rec = main_record(second, "tiny", m)
+        assert rec["finished_at"] == rec0[m]["finished_at"]  # not re-run
+        assert rec["pe_mse"] == rec0[m]["pe_mse"]
+        assert (rec["gt_min_depth_m"], rec["gt_max_depth_m"]) == (lo, hi)
+        assert rec["gt_pixels"] == int(mask.sum())
+        depth = load_depth_file(tmp_path / rec["depth_path"])
+        assert depth.shape == gt.shape
+        want = np.abs(depth[mask] - gt[mask]).mean() * 1000
+        assert rec["gt_mae_mm"] == pytest.approx(want, rel=1e-6)
+        assert rec["gt_range_share"] == pytest.approx(mask.sum() / inner.sum(), rel=1e-9)
+    assert second["gt_range_m"] == [lo, hi]
+    assert f"true depth {lo:g}-{hi:g} m" in (tmp_path / "table.md").read_text()
+
+
+def test_cli_compare_gt_range_checked(bundle, tmp_path, capsys):
+    assert cli_main(["compare", str(bundle), "--methods", "zavg", "--out", str(tmp_path),
+                     "--quiet", "--no-report", "--gt-range", "0.6", "0.2"]) == 2
+    assert "gt range" in capsys.readouterr().err

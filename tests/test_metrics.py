@@ -72,7 +72,7 @@ def test_depth_metrics_counts_missing_estimates_as_failures():
         depth_metrics(est[:10], gt)
     with pytest.raises(HndrError, match="fill: shape"):
         depth_metrics(est, gt, fill=fill[:10])
-    with pytest.raises(HndrError, match="no pixel"):
+    with pytest.raises(HndrError, match="no valid pixel in the evaluation mask"):
         depth_metrics(est, np.full((40, 40), 2.0))
     mask = np.zeros((40, 40), bool)
     mask[0, 0] = True
@@ -90,3 +90,17 @@ def test_a_patch_of_true_depth_does_not_beat_a_full_estimate():
     assert m_p["gt_mae_mm_covered"] == 0.0  # what the old metric reported
     assert m_p["gt_coverage"] == pytest.approx(100 / 48**2)
     assert m_p["gt_mae_mm"] > m_h["gt_mae_mm"]
+
+
+def test_gt_range_share_counts_valid_pixels_outside_the_border():
+    from hndr_classic.metrics import gt_range_share
+
+    gt = np.full((40, 40), 0.3)
+    gt[:, 20:] = 1.5          # half of the image beyond the default range
+    gt[5, 5] = np.nan         # in the border: ignored either way
+    gt[20, 18] = 0.0          # invalid: not counted
+    # a 16 px border leaves rows and columns 16-23: 64 pixels, one invalid, and the
+    # 0.3 m half (columns 16-19) has 32 of them
+    assert gt_range_share(gt) == pytest.approx(31 / 63)
+    assert gt_range_share(gt, 0.1, 2.0) == 1.0
+    assert gt_range_share(np.full((40, 40), np.nan)) == 0.0

@@ -68,6 +68,85 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
+#: Below this share of the valid ground-truth pixels inside the evaluation range, the
+#: GT metrics describe a sliver of the scene: warn (``hndr evaluate --gt-range``).
+GT_RANGE_MIN_SHARE = 0.5
+
+
+class GtRangeWarning(UserWarning):
+    """The ground-truth evaluation range leaves out most of the bundle's true depths."""
+
+
+def gt_range_of(gt_range_m: tuple[float, float] | None) -> tuple[float, float]:
+    """The evaluation range in metres, checked; ``None`` gives the default 0.15-0.65 m."""
+    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
+
+    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    lo, hi = float(lo), float(hi)
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
+        raise HndrError(f"gt range: need 0 <= min < max (metres), got {lo}, {hi}")
+    return lo, hi
+
+
+def gt_depth_metrics(bundle, depth: np.ndarray, depth_std: np.ndarray | None = None,
+                     gt_range_m: tuple[float, float] | None = None,
+                     fill: np.ndarray | None = None) -> dict:
+    """Ground-truth metrics of a depth map (empty without ``bundle.gt_depth``).
+
+    Parameters
+    ----------
+    bundle : Bundle
+    depth : (h, w) array
+        Metres, reference camera; resized bilinearly to the image if another size.
+        Undefined pixels (non-finite, non-positive) are filled with the bundle's
+        ``Z_avg`` and counted, as in :func:`evaluate_depth`.
+    depth_std : (h, w) array, optional
+        Metres, same shape as ``depth``: adds the uncertainty metrics.
+    gt_range_m : (min, max), optional
+        True depths counted (default 0.15-0.65 m). A :class:`GtRangeWarning` says so
+        when it keeps under half of the valid ground-truth pixels.
+    fill : (H, W) array, optional
+        The bundle's ``Z_avg`` at image size if the caller has it (computed here
+        only when ``depth`` has undefined pixels and it is not given).
+
+    Returns
+    -------
+    metrics : dict
+        :func:`~hndr_classic.metrics.depth_metrics`' keys, ``gt_min_depth_m``,
+        ``gt_max_depth_m``, ``gt_range_share`` (fraction of the valid true depths the
+        range kept) and, with ``depth_std``, the uncertainty metrics.
+    """
+    import warnings
+
+    from hndr_classic.lidar import z_avg
+    from hndr_classic.metrics import evaluation_mask, gt_range_share
+
+    lo, hi = gt_range_of(gt_range_m)
+    if bundle.gt_depth is None:
+        return {}
+    if depth_std is not None and depth_std.shape != depth.shape:
+        raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
+    share = gt_range_share(bundle.gt_depth, lo, hi)
+    if share < GT_RANGE_MIN_SHARE:
+        warnings.warn(f"gt range: {lo:g}-{hi:g} m keeps {100 * share:.0f} % of the valid true "
+                      "depths; the GT metrics describe that part only (set --gt-range)",
+                      GtRangeWarning, stacklevel=2)
+    depth = resize_depth(depth, bundle.image_shape)
+    with np.errstate(invalid="ignore"):
+        defined = np.isfinite(depth) & (depth > 0)
+    if defined.all():
+        fill = None
+    elif fill is None:
+        fill = z_avg(bundle)
+    mask = evaluation_mask(bundle.gt_depth, lo, hi)
+    out = depth_metrics(depth, bundle.gt_depth, mask=mask, fill=fill)
+    out.update(gt_min_depth_m=lo, gt_max_depth_m=hi, gt_range_share=share)
+    if depth_std is not None:
+        std_img = resize_depth(depth_std, bundle.image_shape)
+        out.update(uncertainty_metrics(depth, std_img, bundle.gt_depth, mask=mask))
+    return out
+
+
 def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = False,
                    depth_std: np.ndarray | None = None,
                    gt_range_m: tuple[float, float] | None = None) -> dict:
@@ -84,37 +163,28 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     :func:`~hndr_classic.metrics.uncertainty_metrics` (the sparsification curves
     as lists).
 
-    The ground-truth metrics count the pixels of
+    The ground-truth metrics (:func:`gt_depth_metrics`) count the pixels of
     :func:`~hndr_classic.metrics.evaluation_mask`: true depth within ``gt_range_m``
     (default ``(GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)``, the tabletop range of the
     synthetic scenes, 0.15-0.65 m) and away from a 16 px border; the range used is
-    reported as ``gt_min_depth_m`` / ``gt_max_depth_m``.
+    reported as ``gt_min_depth_m`` / ``gt_max_depth_m``, and the share of the valid
+    true depths it keeps as ``gt_range_share``.
     """
     from hndr_classic.lidar import z_avg
-    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, evaluation_mask
 
-    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
-    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
-        raise HndrError(f"gt range: need 0 <= min < max (metres), got {lo}, {hi}")
-
-    if depth_std is not None and bundle.gt_depth is not None:
-        if depth_std.shape != depth.shape:
-            raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
-        std_img = resize_depth(depth_std, bundle.image_shape)
-    depth = resize_depth(depth, bundle.image_shape)
+    gt_range_of(gt_range_m)  # a bad range fails before the photometric pass
+    if depth_std is not None and depth_std.shape != depth.shape:
+        raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
+    full = resize_depth(depth, bundle.image_shape)
     with np.errstate(invalid="ignore"):
-        defined = np.isfinite(depth) & (depth > 0)
+        defined = np.isfinite(full) & (full > 0)
     fill = None if defined.all() else z_avg(bundle)
-    filled = depth if fill is None else np.where(defined, depth, fill)
+    filled = full if fill is None else np.where(defined, full, fill)
     pe = photometric_error(bundle, filled, frames=frames, progress=progress)
     out = {"pe_mae": pe.mae, "pe_mse": pe.mse, "pe_frames": len(pe.frames),
            "pe_samples": pe.n_samples, "pe_coverage": float(defined.mean())}
-    if bundle.gt_depth is not None:
-        mask = evaluation_mask(bundle.gt_depth, lo, hi)
-        out.update(depth_metrics(depth, bundle.gt_depth, mask=mask, fill=fill))
-        out.update(gt_min_depth_m=float(lo), gt_max_depth_m=float(hi))
-        if depth_std is not None:
-            out.update(uncertainty_metrics(depth, std_img, bundle.gt_depth, mask=mask))
+    out.update(gt_depth_metrics(bundle, depth, depth_std=depth_std, gt_range_m=gt_range_m,
+                                fill=fill))
     return out
 
 
@@ -268,6 +338,7 @@ def register(sub) -> None:
     p.add_argument("--frames", default=None, help="query frames as for refine")
     p.add_argument("--gt-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="true depths (m) that the ground-truth metrics count "
-                        "(default 0.15 0.65, the synthetic scenes' tabletop range)")
+                        "(default 0.15 0.65, the synthetic scenes' tabletop range; "
+                        "a warning says when it keeps under half of them)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_evaluate)

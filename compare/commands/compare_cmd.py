@@ -116,6 +116,7 @@ def _cmd_compare(args) -> int:
         seed=args.seed, device=args.device, force=args.force,
         isolate=not args.in_process, timeout_s=args.timeout, progress=not args.quiet,
         workers=args.workers, scheduler=args.scheduler,
+        gt_range_m=tuple(args.gt_range) if args.gt_range is not None else None,
     )
     t0 = time.perf_counter()
     res = run_compare(args.bundles, args.out, options, parse_ablations(args.ablate),
@@ -193,6 +194,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="cpu or cuda (neural)")
     p.add_argument("--timeout", type=float, default=None, help="per-run limit in seconds")
+    p.add_argument("--gt-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="true depths (m) the ground-truth metrics and the report count "
+                        "(default 0.15 0.65); cached runs are re-scored, not re-run")
     p.add_argument("--in-process", action="store_true",
                    help="run methods in this process (faster start; peak RSS less exact)")
     p.add_argument("--workers", type=int, default=None, metavar="N",

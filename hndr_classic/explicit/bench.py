@@ -91,18 +91,22 @@ def _textureless_mask(img_grey: np.ndarray) -> np.ndarray:
     return e < (0.004 ** 2)
 
 
-def evaluate(bundle_path, out_path, frames="all") -> dict:
-    """GT and PE metrics of Z_avg, classic and the true depth; pose errors."""
+def evaluate(bundle_path, out_path, frames="all",
+             gt_range_m: tuple[float, float] | None = None) -> dict:
+    """GT and PE metrics of Z_avg, classic and the true depth; pose errors. The GT
+    metrics count the true depths in ``gt_range_m`` (default 0.15-0.65 m)."""
     from compare.commands.bundle_tools import evaluate_poses
     from hndr_classic.result import load_result_poses
 
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import grey
-    from hndr_classic.metrics import depth_metrics, evaluation_mask
+    from hndr_classic.metrics import (GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, depth_metrics,
+                                      evaluation_mask)
     from hndr_classic.photometric import photometric_error
     from hndr_classic.result import load_depth_file
 
     b = load_bundle(bundle_path)
+    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
     fr = None if frames == "all" else list(range(int(frames)))
     d_c = load_depth_file(out_path)
     d_z = np.load(str(out_path) + ".zavg.npy")
@@ -113,12 +117,13 @@ def evaluate(bundle_path, out_path, frames="all") -> dict:
         pe = photometric_error(b, np.nan_to_num(d, nan=1.0), frames=fr)
         out[f"{name}_pe_mse"] = pe.mse
         if b.gt_depth is not None and name != "gt":
-            m = depth_metrics(d, b.gt_depth)
+            m = depth_metrics(d, b.gt_depth, mask=evaluation_mask(b.gt_depth, lo, hi))
             out[f"{name}_gt_mae_mm"] = m["gt_mae_mm"]
             out[f"{name}_gt_bias_mm"] = m["gt_bias_mm"]
     out.update(evaluate_poses(b, load_result_poses(out_path)))
     if b.gt_depth is not None:
-        flat = _textureless_mask(grey(b.image(0))) & evaluation_mask(b.gt_depth)
+        out.update(gt_min_depth_m=float(lo), gt_max_depth_m=float(hi))
+        flat = _textureless_mask(grey(b.image(0))) & evaluation_mask(b.gt_depth, lo, hi)
         if flat.sum() > 100:
             err_c = np.abs(d_c - b.gt_depth)[flat].mean() * 1e3
             err_z = np.abs(d_z - b.gt_depth)[flat].mean() * 1e3
@@ -167,9 +172,17 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="refined,stored",
                     help="comma list of refined (default config), stored "
                          "(refine_poses=false), exact (true poses in place of the stored)")
+    ap.add_argument("--gt-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                    help="true depths (m) the GT metrics count (default 0.15 0.65)")
     args = ap.parse_args(argv)
 
+    from compare.commands.bundle_tools import gt_range_of
     from hndr_classic.bundle import load_bundle
+
+    try:
+        gt_range = gt_range_of(args.gt_range)
+    except ValueError as exc:
+        raise SystemExit(f"--{exc}") from None
 
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -188,7 +201,7 @@ def main(argv=None) -> int:
         for variant in variants:
             out = work / f"{bp.stem}.classic.{variant}.npz"
             run = _run_child(bp, out, overrides, "all", args.threads, variant)
-            ev = evaluate(bp, out)
+            ev = evaluate(bp, out, gt_range_m=gt_range)
             if variant == "exact":
                 # the run was given the true poses: its starting pose error is zero
                 for key in [k for k in ev if k.startswith("pose_stored_")]:

@@ -145,3 +145,24 @@ def test_uncertainty_table_only_for_methods_with_depth_std():
     res = _results({"zavg": ZAVG, "classic": with_std})
     assert _cells(uncertainty_table(res)) == ["\u2013", "0.70 / 0.95 / 0.43 / 35 %"]
     assert "## Uncertainty (`depth_std`)" in render_table_md(res)
+
+
+def test_bench_evaluate_counts_the_gt_range(bundle, tmp_path):
+    """``hndr bench classic --gt-range``: the GT figures are those of the given range."""
+    from hndr_classic.explicit.bench import evaluate
+
+    with load_bundle(bundle) as b:
+        gt = b.gt_depth.astype(np.float64)
+        za = z_avg(b)
+    est = tmp_path / "c.npy"
+    np.save(est, (gt + 0.002).astype(np.float32))   # 2 mm everywhere
+    np.save(str(est) + ".zavg.npy", za)
+    inner = evaluation_mask(gt, 0.0, np.inf)
+    lo, hi = (float(q) for q in np.quantile(gt[inner], [0.3, 0.9]))
+    ev = evaluate(bundle, est, gt_range_m=(lo, hi))
+    m = evaluation_mask(gt, lo, hi)
+    assert 0 < m.sum() < inner.sum()
+    assert ev["classic_gt_mae_mm"] == pytest.approx(2.0, rel=1e-4)
+    assert ev["zavg_gt_mae_mm"] == pytest.approx(np.abs(za - gt)[m].mean() * 1e3, rel=1e-6)
+    assert (ev["gt_min_depth_m"], ev["gt_max_depth_m"]) == (lo, hi)
+    assert ev["zavg_gt_mae_mm"] != pytest.approx(evaluate(bundle, est)["zavg_gt_mae_mm"])

@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     try:
         gt_range = gt_range_of(args.gt_range)
     except ValueError as exc:
-        raise SystemExit(f"--{exc}") from None
+        raise SystemExit(f"--gt-range: {exc}") from None
 
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)

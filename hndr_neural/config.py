@@ -160,6 +160,17 @@ class TrainConfig:
         ``"gaussian"``: patch differences weighted by the normalised Gaussian of
         ``patch_sigma``; ``"uniform"`` (code): plain mean over the ``K x K`` RGB
         patch (``nn.MSELoss``).
+    support : str
+        ``"fixed"`` (paper, code): every patch uses the weights of ``loss_weights``.
+        ``"adaptive"``: those weights times ``exp(-d_k / gamma)`` per sample,
+        renormalised, with ``d_k`` the mean absolute RGB difference (0-255) of the
+        reference patch's pixel ``k`` to its centre: adaptive support weights
+        (Yoon and Kweon, CVPR 2005). A patch centred on the background next to a
+        textured foreground otherwise matches at the foreground's disparity and the
+        edge moves outward ("foreground fattening").
+    support_colour_scale : float or None
+        ``gamma`` (0-255 units); ``None`` = measured per step, the median of
+        ``d_k`` over the step's reference patches (the image's own contrast).
     out_of_bounds : str
         ``"drop"``: samples whose patches leave either image (or points behind a
         camera) are left out of both means; ``"zero"`` (code): bilinear samples
@@ -211,6 +222,12 @@ class TrainConfig:
         of the model's depth to ``Z_avg`` on textured reference pixels, weighed
         against the stored path's scale by ``lidar_scale_sigma`` vs
         ``pose_sigma_t_frac``.
+    pose_mode_gauge : bool
+        With the scale gauge: also project the inverse-depth / rotation mode out of
+        the rotation corrections after every step (rotations that follow each
+        frame's baseline, ``(t_y, -t_x, 0)``, shift the inverse depth alike, which
+        the images barely see), so the rotations keep the stored path's position
+        along it (``train.remove_mode_component``).
     lidar_scale_sigma : float
         Relative std of the LiDAR's global scale in the gauge (1 %, the explicit
         solver's assumed accuracy class of phone time-of-flight depth).
@@ -233,6 +250,8 @@ class TrainConfig:
     downscale: int = 1
     lidar_init: str = "lidar"
     loss_weights: str = "gaussian"
+    support: str = "fixed"
+    support_colour_scale: float | None = None
     out_of_bounds: str = "drop"
     sample_region: str = "inside"
     refined_intrinsics: str = "own"
@@ -248,6 +267,7 @@ class TrainConfig:
     readout_axis: str = "u_desc"
     pose_line: str = "middle"
     pose_scale_gauge: bool = True
+    pose_mode_gauge: bool = False
     lidar_scale_sigma: float = 0.01
     gauge_pixels: int = 16384
 
@@ -388,6 +408,10 @@ class NeuralConfig:
         _int(t.downscale, "train.downscale", 1, 16)
         _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
         _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
+        _choice(t.support, "train.support", ("fixed", "adaptive"))
+        if t.support_colour_scale is not None:
+            _num(t.support_colour_scale, "train.support_colour_scale", 0.0, None,
+                 strict_low=True)
         _choice(t.out_of_bounds, "train.out_of_bounds", ("drop", "zero"))
         _choice(t.sample_region, "train.sample_region", ("inside", "code"))
         _choice(t.refined_intrinsics, "train.refined_intrinsics", ("own", "code"))
@@ -406,6 +430,7 @@ class NeuralConfig:
         _choice(t.readout_axis, "train.readout_axis", ("u_desc", "u_asc", "v_asc", "v_desc"))
         _choice(t.pose_line, "train.pose_line", ("middle", "first"))
         _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
+        _bool(t.pose_mode_gauge, "train.pose_mode_gauge")
         _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
         _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
         if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:

@@ -253,6 +253,60 @@ def project_out_path_scale(model: DepthModel, data: FrameData) -> float:
     return float(s)
 
 
+def remove_mode_component(w_corr: torch.Tensor, t_stored: torch.Tensor,
+                          sigma_w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project the inverse-depth / rotation mode out of rotation corrections.
+
+    Adding ``gamma`` to every inverse depth moves frame ``i``'s image like the left
+    rotation ``gamma m_i``, ``m_i = (t_y, -t_x, 0)``
+    (:func:`hndr_classic.explicit.poses.inverse_depth_mode`), so rotation
+    corrections that follow ``m_i`` slide the depth's level against its inverse
+    (a tilt of a slanted plane) where the images cannot see it. The component is
+    the prior-weighted least-squares coefficient
+    ``a = sum w_i . m_i / sigma_i^2 / sum |m_i|^2 / sigma_i^2``.
+
+    Parameters
+    ----------
+    w_corr : (N, 3) tensor
+        Rotation corrections (rad, query-camera frame).
+    t_stored : (N, 3) tensor
+        The frames' translations (``T_qry_from_ref``, metres); zero rows (the
+        reference) are untouched.
+    sigma_w : (N,) tensor
+        Each frame's rotation prior std (rad).
+
+    Returns
+    -------
+    w_proj : (N, 3) tensor
+        ``w_corr - a m``; ``sum w_proj . m_i / sigma_i^2 = 0``.
+    a : scalar tensor
+        The removed coefficient (1/m).
+    """
+    m = torch.stack([t_stored[:, 1], -t_stored[:, 0], torch.zeros_like(t_stored[:, 0])], dim=1)
+    prec = 1.0 / sigma_w.square()
+    den = (prec[:, None] * m * m).sum()
+    if float(den) <= 0.0:
+        return w_corr, w_corr.new_zeros(())
+    a = (prec[:, None] * w_corr * m).sum() / den
+    return w_corr - a * m, a
+
+
+@torch.no_grad()
+def project_out_inverse_depth_mode(model: DepthModel, data: FrameData) -> float:
+    """Apply :func:`remove_mode_component` to the model's rotation corrections in
+    place (sigma units); returns the removed coefficient (0 without refinement)."""
+    if model.pose_delta is None or len(model.pose_delta) < 2:
+        return 0.0
+    sig_w = model.pose_sigmas[1:, 1].to(torch.float64)
+    p = torch.stack([q[3:] for q in list(model.pose_delta)[1:]]).to(torch.float64)
+    t_st = data.T_qry_from_ref[1:, :3, 3].to(torch.float64) * model.path_scale
+    w_proj, a = remove_mode_component(p * sig_w[:, None], t_st, sig_w)
+    new = w_proj / sig_w[:, None]
+    for k, q in enumerate(list(model.pose_delta)[1:]):
+        q[3:] = new[k].to(q.dtype)
+    return float(a)
+
+
 def band_weights(cfg: NeuralConfig, epoch: float, device=None) -> torch.Tensor | None:
     """Coarse-to-fine weights of the encoding's frequencies at ``epoch`` (BARF:
     ``(1 - cos(pi clamp(a - k, 0, 1))) / 2`` with ``a = L epoch / warmup``), or
@@ -321,12 +375,15 @@ class _WeightedSSD(torch.autograd.Function):
     def forward(ctx, patch_a, patch_b, weights):
         diff = patch_a - patch_b
         ctx.save_for_backward(diff, weights)
-        return (diff * diff).sum(dim=-1) @ weights
+        if weights.dim() == 1:
+            return (diff * diff).sum(dim=-1) @ weights
+        return ((diff * diff).sum(dim=-1) * weights).sum(dim=-1)
 
     @staticmethod
     def backward(ctx, grad_out):
         diff, weights = ctx.saved_tensors
-        grad_a = diff * (2.0 * grad_out[:, None, None] * weights[None, :, None])
+        w = weights[None, :, None] if weights.dim() == 1 else weights[:, :, None]
+        grad_a = diff * (2.0 * grad_out[:, None, None] * w)
         return grad_a, (-grad_a if ctx.needs_input_grad[1] else None), None
 
 
@@ -337,8 +394,8 @@ def weighted_patch_ssd(patch_a: torch.Tensor, patch_b: torch.Tensor,
     Parameters
     ----------
     patch_a, patch_b : (M, K*K, C) tensors
-    weights : (K*K,) tensor
-        Constant (no gradient).
+    weights : (K*K,) or (M, K*K) tensor
+        Constant (no gradient): one set for every patch, or one per patch.
 
     Returns
     -------
@@ -348,6 +405,39 @@ def weighted_patch_ssd(patch_a: torch.Tensor, patch_b: torch.Tensor,
         raise ValueError("weights: must be a constant (requires_grad is set)")
     out: torch.Tensor = _WeightedSSD.apply(patch_a, patch_b, weights)
     return out
+
+
+def adaptive_support_weights(patch_ref: torch.Tensor, weights: torch.Tensor,
+                             colour_scale: float | None = None) -> torch.Tensor:
+    """Per-patch weights that follow the reference patch's colour (adaptive support).
+
+    ``w_mk = weights_k exp(-d_mk / gamma)``, renormalised to sum to one per patch,
+    with ``d_mk`` the mean absolute RGB difference (0-255) of pixel ``k`` of patch
+    ``m`` to its centre. The pixels of a patch that do not look like its centre
+    (the other side of an edge) count less, so a background pixel beside a textured
+    foreground is matched on the background.
+
+    Parameters
+    ----------
+    patch_ref : (M, K*K, C) tensor
+        Reference patches, 0-255; the centre is sample ``(K*K) // 2``.
+    weights : (K*K,) tensor
+        The fixed weights (summing to one).
+    colour_scale : float, optional
+        ``gamma``; default the median of ``d`` over all patches (a scale the
+        image's own contrast sets, so the weights do not depend on its units).
+
+    Returns
+    -------
+    weights : (M, K*K) tensor
+        No gradient; each row sums to one.
+    """
+    with torch.no_grad():
+        centre = patch_ref[:, patch_ref.shape[1] // 2: patch_ref.shape[1] // 2 + 1]
+        d = (patch_ref - centre).abs().mean(dim=-1)
+        gamma = float(colour_scale) if colour_scale is not None else float(d.median())
+        w = weights[None, :] * torch.exp(-d / max(gamma, 1e-6))
+        return w / w.sum(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
@@ -464,6 +554,8 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     n_valid = int(valid.sum())
     if n_valid == 0:
         return None
+    if t.support == "adaptive":
+        weights = adaptive_support_weights(patch_r, weights, t.support_colour_scale)
     # Weighted squared colour difference, mean over RGB, in [0, 1] units.
     photo_each = weighted_patch_ssd(patch_f, patch_r, weights) * (1.0 / (3 * 255.0**2))
     # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a
@@ -721,6 +813,8 @@ class Trainer:
             self.optimizer.step()
             if self.gauge:
                 project_out_path_scale(self.model, self.data)
+                if cfg.train.pose_mode_gauge:
+                    project_out_inverse_depth_mode(self.model, self.data)
             photo_sum += res.photometric
             lidar_sum += res.lidar
             steps += 1

@@ -220,3 +220,72 @@ def test_weighted_patch_ssd_derivatives():
                                ((d * d).sum(-1) @ w).numpy(), rtol=1e-12)
     with pytest.raises(ValueError, match="weights"):
         weighted_patch_ssd(a, b, w.clone().requires_grad_())
+    # one set of weights per patch (adaptive support): the same backward, row-wise
+    w2 = torch.as_tensor(RNG.random((5, 9)))
+    assert torch.autograd.gradcheck(weighted_patch_ssd, (a, b, w2), eps=1e-6, atol=1e-6)
+    np.testing.assert_allclose(weighted_patch_ssd(a, b, w2).detach().numpy(),
+                               ((d * d).sum(-1) * w2).sum(-1).numpy(), rtol=1e-12)
+
+
+def test_adaptive_support_weights_hand_computed():
+    """Pixels unlike the patch centre lose weight by exp(-d / gamma), gamma the
+    median colour difference unless given; rows sum to one."""
+    from hndr_neural.train import adaptive_support_weights
+
+    # two 3x3 patches (K*K = 9, centre index 4), RGB
+    p = torch.zeros((2, 9, 3), dtype=torch.float64)
+    p[0, :, :] = 100.0
+    p[0, [0, 3, 6]] = 160.0           # patch 0: the left column across an edge (d = 60)
+    p[1] = torch.arange(9, dtype=torch.float64)[:, None] * torch.tensor([1.0, 2.0, 3.0])
+    g = torch.full((9,), 1 / 9, dtype=torch.float64)
+    w = adaptive_support_weights(p, g, colour_scale=30.0)
+    d0 = torch.tensor([60, 0, 0, 60, 0, 0, 60, 0, 0], dtype=torch.float64)
+    want0 = torch.exp(-d0 / 30.0) / torch.exp(-d0 / 30.0).sum()
+    torch.testing.assert_close(w[0], want0, rtol=1e-12, atol=0)
+    d1 = (torch.arange(9, dtype=torch.float64) - 4).abs() * 2.0   # mean of 1, 2, 3 x |k - 4|
+    want1 = torch.exp(-d1 / 30.0) / torch.exp(-d1 / 30.0).sum()
+    torch.testing.assert_close(w[1], want1, rtol=1e-12, atol=0)
+    assert w[0, 0] < 0.025 < 0.15 < w[0, 4]   # e^-2 of the weight of a pixel like the centre
+    # measured scale: the median of all 18 differences
+    d_all = torch.cat([d0, d1])
+    gamma = float(d_all.median())
+    w_m = adaptive_support_weights(p, g)
+    want_m = torch.exp(-d0 / gamma) / torch.exp(-d0 / gamma).sum()
+    torch.testing.assert_close(w_m[0], want_m, rtol=1e-12, atol=0)
+    torch.testing.assert_close(w_m.sum(-1), torch.ones(2, dtype=torch.float64))
+    assert not w_m.requires_grad
+
+
+def test_adaptive_support_matches_a_background_pixel_on_the_background():
+    """Foreground fattening, and what adaptive support does to it: a background pixel
+    2 px from a textured foreground that moves away from it (so the pixel stays
+    visible). Its 11x11 Gaussian patch matches best at the foreground's disparity;
+    with adaptive support, at its own."""
+    from hndr_neural.geometry import patch_weight_tensor
+    from hndr_neural.train import adaptive_support_weights, weighted_patch_ssd
+
+    rng = np.random.default_rng(5)
+    H, W, d_fg, d_bg, edge = 40, 80, -6, 2, 40     # columns < edge: foreground
+    fg = rng.uniform(0, 255, (H, W + 20, 3))       # strong texture
+    bg = 120 + rng.uniform(-6, 6, (H, W + 20, 3))  # weak texture
+    cols = np.arange(W)
+    ref = np.where((cols < edge)[None, :, None], fg[:, 10:10 + W], bg[:, 10:10 + W])
+    # reference pixel c is seen at c + d in the query (the foreground in front)
+    qry = np.where((cols < edge + d_fg)[None, :, None], fg[:, 10 - d_fg:10 - d_fg + W],
+                   bg[:, 10 - d_bg:10 - d_bg + W])
+    K, r = 11, 5
+    y, x = 20, edge + 2                            # background, 2 px from the edge
+
+    def patch(img, xc):
+        return torch.as_tensor(img[y - r:y + r + 1, xc - r:xc + r + 1].reshape(1, K * K, 3))
+
+    g = patch_weight_tensor(K, dtype=torch.float64)           # sigma K / 5
+    p_ref = patch(ref, x)
+    shifts = list(range(-8, 9))
+
+    def best(weights):
+        costs = [float(weighted_patch_ssd(patch(qry, x + s), p_ref, weights)) for s in shifts]
+        return shifts[int(np.argmin(costs))]
+
+    assert best(g) == d_fg                                  # fattened
+    assert best(adaptive_support_weights(p_ref, g)) == d_bg  # on its own surface

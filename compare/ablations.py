@@ -121,6 +121,18 @@ ABLATIONS: dict[str, Ablation] = {
                         "brightness constancy's pose steps (docs/explicit-solver.md).",
         ),
         Ablation(
+            "support", "Fixed patch weights vs adaptive support",
+            # the MLP's patch loss; the explicit solver has no such key and is
+            # reported as not supported
+            (Variant("fixed", overrides=(("support", "fixed"),)),
+             Variant("adaptive", overrides=(("support", "adaptive"),))),
+            uses_config=True,
+            expectation="Fixed patches centred on a background pixel beside a textured "
+                        "foreground match at the foreground's disparity, so edges move "
+                        "outward (negative error on the background side); adaptive support "
+                        "weights the pixels that look like the centre (docs/neural-solver.md).",
+        ),
+        Ablation(
             "lidar-weight", "Paper's LiDAR weight vs the LiDAR's measured likelihood",
             # the explicit solver's final stage; the MLP has no such key and is
             # reported as not supported

@@ -265,6 +265,22 @@ def test_harness_ablations_offer_presets_and_pose_refinement():
         assert load_config(name, overrides=dict(refined.overrides)).train.refine_poses
 
 
+def test_support_ablation_is_the_mlp_patch_weighting():
+    from compare.ablations import ABLATIONS
+    from hndr_classic.errors import ConfigError
+    from hndr_classic.explicit.config import load_config as classic_config
+
+    v = {x.label: dict(x.overrides) for x in ABLATIONS["support"].variants}
+    assert v == {"fixed": {"support": "fixed"}, "adaptive": {"support": "adaptive"}}
+    for name in ("quick", "paper", "official"):
+        assert load_config(name, overrides=v["adaptive"]).train.support == "adaptive"
+        assert load_config(name, overrides=v["fixed"]).train.support == "fixed"
+    with pytest.raises(ConfigError):             # the harness reports "not supported"
+        classic_config(overrides=v["adaptive"])
+    with pytest.raises(ConfigError, match="train.support"):
+        load_config("quick", overrides={"support": "bilateral"})
+
+
 def test_fast_zero_padded_paths_equal_the_masked_sampler():
     from hndr_neural.geometry import gaussian_patch_mean, sample_patches_zero_padded
     rng = np.random.default_rng(3)

@@ -112,7 +112,8 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     if cfg.train.refine_poses:
         ref = trainer.data.frame_ids[0]
         T_all = np.stack([bundle.T_qry_from_ref(i, ref) for i in range(bundle.num_frames)])
-        learned = refined_poses(trainer.model, trainer.data)
+        learned = refined_poses(trainer.model, trainer.data,
+                                T_stored=T_all[list(trainer.data.frame_ids)])
         for row, i in enumerate(trainer.data.frame_ids):
             T_all[i] = learned[row]
         T_out = T_all.astype(np.float64)

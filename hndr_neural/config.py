@@ -222,12 +222,6 @@ class TrainConfig:
         of the model's depth to ``Z_avg`` on textured reference pixels, weighed
         against the stored path's scale by ``lidar_scale_sigma`` vs
         ``pose_sigma_t_frac``.
-    pose_mode_gauge : bool
-        With the scale gauge: also project the inverse-depth / rotation mode out of
-        the rotation corrections after every step (rotations that follow each
-        frame's baseline, ``(t_y, -t_x, 0)``, shift the inverse depth alike, which
-        the images barely see), so the rotations keep the stored path's position
-        along it (``train.remove_mode_component``).
     lidar_scale_sigma : float
         Relative std of the LiDAR's global scale in the gauge (1 %, the explicit
         solver's assumed accuracy class of phone time-of-flight depth).
@@ -267,7 +261,6 @@ class TrainConfig:
     readout_axis: str = "u_desc"
     pose_line: str = "middle"
     pose_scale_gauge: bool = True
-    pose_mode_gauge: bool = False
     lidar_scale_sigma: float = 0.01
     gauge_pixels: int = 16384
 
@@ -430,7 +423,6 @@ class NeuralConfig:
         _choice(t.readout_axis, "train.readout_axis", ("u_desc", "u_asc", "v_asc", "v_desc"))
         _choice(t.pose_line, "train.pose_line", ("middle", "first"))
         _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
-        _bool(t.pose_mode_gauge, "train.pose_mode_gauge")
         _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
         _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
         if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
@@ -500,14 +492,18 @@ def paper_config() -> NeuralConfig:
 def quick_config() -> NeuralConfig:
     """For tests and the demo: minutes on 2 CPU cores at 480x360 with 30 frames.
 
-    Same model, step and loss as ``paper``; fewer epochs with a larger learning rate
+    Same model and step as ``paper``; fewer epochs with a larger learning rate
     and faster decay so most of the paper's total step size is covered. Pose
     refinement is on (``train.refine_poses``, with its scale gauge): stored poses
     are never exact, and with realistic tracking error the stored path's scale
     error went straight into the depth without it (480x360, seed 11: relief 10.8,
     tabletop 16.4, motorcycle 14.7 mm against 1.4, 13.3, 9.7 mm with it; with exact
-    poses it costs 3-12 %, docs/neural-solver.md). ``paper`` and ``official`` keep
-    the paper's trusted poses.
+    poses it costs 3-12 %, docs/neural-solver.md). The patch loss uses adaptive
+    support (``train.support``): the fixed patch moved depth edges outward onto the
+    background, and adaptive support lowered the GT error on all eight of our
+    480x360 bundles measured (2-9 %; +1.4 % on the independent renderer's sphere,
+    docs/neural-solver.md). ``paper`` and ``official``
+    keep the paper's trusted poses and fixed patch weights.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30
@@ -515,6 +511,7 @@ def quick_config() -> NeuralConfig:
     cfg.train.lr_decay = 0.95
     cfg.train.num_samples = 4096
     cfg.train.refine_poses = True
+    cfg.train.support = "adaptive"
     return cfg
 
 

@@ -181,12 +181,52 @@ def relative_poses(model: DepthModel, data: FrameData, row: int,
     return T_qr, T_rq
 
 
-def refined_poses(model: DepthModel, data: FrameData) -> np.ndarray:
-    """Every row's (corrected) ``T_qry_from_ref`` as float64, (N, 4, 4)."""
-    with torch.no_grad():
-        out = [relative_poses(model, data, row)[0].double().cpu().numpy()
-               for row in range(len(data.frame_ids))]
-    out[0] = np.eye(4)
+def _rotation_exp(w: np.ndarray) -> np.ndarray:
+    """Exact ``exp([w]x)`` (Rodrigues), float64 (3, 3)."""
+    theta = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-12:
+        return np.eye(3) + W
+    return (np.eye(3) + (np.sin(theta) / theta) * W
+            + ((1.0 - np.cos(theta)) / theta**2) * (W @ W))
+
+
+def refined_poses(model: DepthModel, data: FrameData,
+                  T_stored: np.ndarray | None = None) -> np.ndarray:
+    """Every row's (corrected) ``T_qry_from_ref`` as float64, (N, 4, 4).
+
+    Parameters
+    ----------
+    model : DepthModel
+    data : FrameData
+    T_stored : (N, 4, 4) float64 array, optional
+        The rows' stored ``T_qry_from_ref`` at full precision (the frame data holds
+        them in its working dtype, float32 on a CPU run, whose rotations are
+        orthonormal to ~1e-7 only). Given, each pose is composed in float64 with
+        the exact exponential of its correction (training uses the second-order
+        form, which differs by ``|w|^3 / 6``), so the written rotations are
+        orthonormal to rounding.
+    """
+    if T_stored is None or model.pose_delta is None:
+        with torch.no_grad():
+            out = [relative_poses(model, data, row)[0].double().cpu().numpy()
+                   for row in range(len(data.frame_ids))]
+        out[0] = np.eye(4)
+        return np.stack(out)
+    T_stored = np.asarray(T_stored, np.float64)
+    if T_stored.shape != (len(data.frame_ids), 4, 4):
+        raise ValueError(f"T_stored: shape {T_stored.shape}, need ({len(data.frame_ids)}, 4, 4)")
+    scale = float(model.path_scale)
+    sig = model.pose_sigmas.double().cpu().numpy()
+    out = [np.eye(4)]
+    for row in range(1, len(data.frame_ids)):
+        p = model.pose_delta[row].detach().double().cpu().numpy()
+        corr = np.eye(4)
+        corr[:3, :3] = _rotation_exp(p[3:] * sig[row, 1])
+        corr[:3, 3] = p[:3] * sig[row, 0]
+        T = T_stored[row].copy()
+        T[:3, 3] *= scale
+        out.append(corr @ T)
     return np.stack(out)
 
 
@@ -251,60 +291,6 @@ def project_out_path_scale(model: DepthModel, data: FrameData) -> float:
     for k, q in enumerate(list(model.pose_delta)[1:]):
         q[:3] = new[k].to(q.dtype)
     return float(s)
-
-
-def remove_mode_component(w_corr: torch.Tensor, t_stored: torch.Tensor,
-                          sigma_w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project the inverse-depth / rotation mode out of rotation corrections.
-
-    Adding ``gamma`` to every inverse depth moves frame ``i``'s image like the left
-    rotation ``gamma m_i``, ``m_i = (t_y, -t_x, 0)``
-    (:func:`hndr_classic.explicit.poses.inverse_depth_mode`), so rotation
-    corrections that follow ``m_i`` slide the depth's level against its inverse
-    (a tilt of a slanted plane) where the images cannot see it. The component is
-    the prior-weighted least-squares coefficient
-    ``a = sum w_i . m_i / sigma_i^2 / sum |m_i|^2 / sigma_i^2``.
-
-    Parameters
-    ----------
-    w_corr : (N, 3) tensor
-        Rotation corrections (rad, query-camera frame).
-    t_stored : (N, 3) tensor
-        The frames' translations (``T_qry_from_ref``, metres); zero rows (the
-        reference) are untouched.
-    sigma_w : (N,) tensor
-        Each frame's rotation prior std (rad).
-
-    Returns
-    -------
-    w_proj : (N, 3) tensor
-        ``w_corr - a m``; ``sum w_proj . m_i / sigma_i^2 = 0``.
-    a : scalar tensor
-        The removed coefficient (1/m).
-    """
-    m = torch.stack([t_stored[:, 1], -t_stored[:, 0], torch.zeros_like(t_stored[:, 0])], dim=1)
-    prec = 1.0 / sigma_w.square()
-    den = (prec[:, None] * m * m).sum()
-    if float(den) <= 0.0:
-        return w_corr, w_corr.new_zeros(())
-    a = (prec[:, None] * w_corr * m).sum() / den
-    return w_corr - a * m, a
-
-
-@torch.no_grad()
-def project_out_inverse_depth_mode(model: DepthModel, data: FrameData) -> float:
-    """Apply :func:`remove_mode_component` to the model's rotation corrections in
-    place (sigma units); returns the removed coefficient (0 without refinement)."""
-    if model.pose_delta is None or len(model.pose_delta) < 2:
-        return 0.0
-    sig_w = model.pose_sigmas[1:, 1].to(torch.float64)
-    p = torch.stack([q[3:] for q in list(model.pose_delta)[1:]]).to(torch.float64)
-    t_st = data.T_qry_from_ref[1:, :3, 3].to(torch.float64) * model.path_scale
-    w_proj, a = remove_mode_component(p * sig_w[:, None], t_st, sig_w)
-    new = w_proj / sig_w[:, None]
-    for k, q in enumerate(list(model.pose_delta)[1:]):
-        q[3:] = new[k].to(q.dtype)
-    return float(a)
 
 
 def band_weights(cfg: NeuralConfig, epoch: float, device=None) -> torch.Tensor | None:
@@ -813,8 +799,6 @@ class Trainer:
             self.optimizer.step()
             if self.gauge:
                 project_out_path_scale(self.model, self.data)
-                if cfg.train.pose_mode_gauge:
-                    project_out_inverse_depth_mode(self.model, self.data)
             photo_sum += res.photometric
             lidar_sum += res.lidar
             steps += 1

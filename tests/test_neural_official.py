@@ -61,6 +61,8 @@ def test_official_preset_is_the_codes_elements_and_paper_the_texts():
     assert o.train.lr == p.train.lr == 5e-5 and o.train.epochs == 200
     assert p.confidence.median_size == 5 and p.model.pe_pi
     assert q.model == p.model and q.confidence == p.confidence
+    # the patch loss: fixed weights in the paper's text and the code, adaptive in quick
+    assert o.train.support == p.train.support == "fixed" and q.train.support == "adaptive"
 
 
 def test_positional_encoding_with_and_without_pi():

@@ -16,10 +16,8 @@ from hndr_neural.data import build_frame_data  # noqa: E402
 from hndr_neural.synthetic import make_planes_bundle  # noqa: E402
 from hndr_neural.train import (  # noqa: E402
     Trainer,
-    project_out_inverse_depth_mode,
     project_out_path_scale,
     refined_poses,
-    remove_mode_component,
     remove_scale_component,
 )
 
@@ -63,54 +61,6 @@ def test_remove_scale_component_hand_values():
     assert float(s2) == pytest.approx(0.02) and float(pure.abs().max()) < 1e-15
     keep, s3 = remove_scale_component(out, t_st)
     assert abs(float(s3)) < 1e-15 and torch.allclose(keep, out)
-
-
-def test_remove_mode_component_hand_values():
-    """m_i = (t_y, -t_x, 0); a = sum w.m / s^2 / sum |m|^2 / s^2 (prior-weighted)."""
-    t_st = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.5]], dtype=torch.float64)
-    sig = torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64)
-    w = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.3, 0.2], [0.4, 0.0, -0.1]], dtype=torch.float64)
-    # m = [(0, 0, 0), (0, -1, 0), (2, 0, 0)]; num = 0.3 / 1 + 0.8 / 4 = 0.5,
-    # den = 1 / 1 + 4 / 4 = 2, a = 0.25
-    out, a = remove_mode_component(w, t_st, sig)
-    assert float(a) == pytest.approx(0.25)
-    want = np.array([[0, 0, 0], [0.1, -0.05, 0.2], [-0.1, 0.0, -0.1]])
-    assert out.numpy() == pytest.approx(want)
-    m = torch.tensor([[0.0, 0, 0], [0, -1, 0], [2, 0, 0]], dtype=torch.float64)
-    assert float((out * m / sig[:, None] ** 2).sum()) == pytest.approx(0.0, abs=1e-15)
-    pure, a2 = remove_mode_component(0.003 * m, t_st, sig)
-    assert float(a2) == pytest.approx(0.003) and float(pure.abs().max()) < 1e-15
-
-
-def test_mode_gauge_keeps_the_rotations_off_the_mode(bundle):
-    """After real steps with ``pose_mode_gauge`` the rotation corrections have no
-    component along the inverse-depth mode; an injected one is removed exactly,
-    and the rest of the correction is left as it was."""
-    cfg = load_config("quick", overrides={**FAST, "refine_poses": True, "pose_mode_gauge": True,
-                                          "pose_lr": 2.0})
-    data = build_frame_data(bundle, list(range(1, bundle.num_frames)), 1)
-    tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z_avg(bundle))
-    tr.train(2)
-    sig_w = tr.model.pose_sigmas[1:, 1].double()
-    t_st = data.T_qry_from_ref[1:, :3, 3].double() * tr.model.path_scale
-    def rotations():
-        return torch.stack([q[3:] for q in list(tr.model.pose_delta)[1:]]).detach().double() * sig_w[:, None]
-    w = rotations()
-    assert float(w.abs().max()) > 1e-9                       # the rotations did move
-    assert abs(float(remove_mode_component(w, t_st, sig_w)[1])) < 1e-9
-    m = torch.stack([t_st[:, 1], -t_st[:, 0], torch.zeros_like(t_st[:, 0])], dim=1)
-    with torch.no_grad():
-        for k, q in enumerate(list(tr.model.pose_delta)[1:]):
-            q[3:] = ((w[k] + 0.02 * m[k]) / sig_w[k]).to(q.dtype)
-    assert project_out_inverse_depth_mode(tr.model, data) == pytest.approx(0.02, rel=1e-4)
-    assert torch.allclose(rotations(), w, atol=1e-9)
-    # without the switch the steps do leave a component along the mode (the check can fail)
-    cfg_off = load_config("quick", overrides={**FAST, "refine_poses": True, "pose_lr": 2.0})
-    tr_off = Trainer(data, cfg_off, seed=0, progress=False, z_lidar=z_avg(bundle))
-    tr_off.train(2)
-    w_off = torch.stack([q[3:] for q in list(tr_off.model.pose_delta)[1:]]).detach().double() * sig_w[:, None]
-    t_off = data.T_qry_from_ref[1:, :3, 3].double() * tr_off.model.path_scale
-    assert abs(float(remove_mode_component(w_off, t_off, sig_w)[1])) > 1e-6
 
 
 @pytest.mark.parametrize("gauge", [True, False])
@@ -250,3 +200,23 @@ def test_resume_with_gauge_restores_the_path_scale(bundle, tmp_path):
     a, b = full.model.state_dict(), resumed.model.state_dict()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_refined_poses_at_full_precision(bundle):
+    """With the stored poses in float64 the refined ones are composed exactly: the
+    same poses as the working-dtype path to its precision, rotations orthonormal to
+    rounding, the reference the identity."""
+    cfg = load_config("quick", overrides={**FAST, "refine_poses": True, "pose_lr": 2.0})
+    data = build_frame_data(bundle, list(range(1, bundle.num_frames)), 1)
+    tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z_avg(bundle))
+    tr.train(2)
+    T64 = np.stack([bundle.T_qry_from_ref(i, data.frame_ids[0]) for i in data.frame_ids])
+    fast = refined_poses(tr.model, data)
+    exact = refined_poses(tr.model, data, T_stored=T64)
+    assert np.abs(exact[1:, :3, 3] - T64[1:, :3, 3] * float(tr.model.path_scale)).max() > 1e-7
+    np.testing.assert_allclose(exact, fast, atol=2e-6)
+    R = exact[:, :3, :3]
+    assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-12
+    np.testing.assert_array_equal(exact[0], np.eye(4))
+    with pytest.raises(ValueError, match="T_stored"):
+        refined_poses(tr.model, data, T_stored=T64[1:])

@@ -634,7 +634,7 @@ class Harness:
             if (self.options.force and jid not in self._ran) or not self.is_done(j):
                 todo.append(j)
             else:
-                self._rescore(j)
+                self.rescore(jid)
         if self.options.workers is not None or self.options.scheduler is not None:
             self._run_dask(todo)
             return [self.job_id(j) for j in jobs]
@@ -652,25 +652,27 @@ class Harness:
             self._ran.add(self.job_id(job))
         return [self.job_id(j) for j in jobs]
 
-    def _rescore(self, job: Job) -> None:
-        """Re-score a cached run whose GT metrics counted another depth range (the
-        depth file is kept, so only the GT metrics are recomputed, not the PE)."""
+    def rescore(self, run_id: str) -> None:
+        """Re-score a cached run whose GT metrics counted another range of true
+        depths than ``options.gt_range_m`` (the depth file is kept, so only the GT
+        metrics are recomputed, not the PE). Runs without GT metrics are left alone."""
         from compare.commands.bundle_tools import gt_depth_metrics, gt_range_of
         from hndr_classic.bundle import load_bundle
         from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
         from hndr_classic.result import load_depth_file, load_depth_std
 
-        rec = self.results["runs"][self.job_id(job)]
-        if rec.get("status") != OK or "gt_mae_mm" not in rec:
+        rec = self.results["runs"].get(run_id)
+        if rec is None or rec.get("status") != OK or "gt_mae_mm" not in rec:
             return
-        want = gt_range_of(job.gt_range_m)
+        want = gt_range_of(self.options.gt_range_m)
         had = (rec.get("gt_min_depth_m", GT_MIN_DEPTH_M), rec.get("gt_max_depth_m", GT_MAX_DEPTH_M))
-        if tuple(map(float, had)) == want:
+        bundle_info = self.results["bundles"].get(rec.get("bundle"))
+        if tuple(map(float, had)) == want or bundle_info is None:
             return
         depth_path = self.out_dir / rec["depth_path"]
         depth = load_depth_file(depth_path)
         depth_std = load_depth_std(depth_path, depth.shape)
-        with load_bundle(job.bundle, warn=False) as bundle:
+        with load_bundle(bundle_info["path"], warn=False) as bundle:
             rec.update(gt_depth_metrics(bundle, depth, depth_std=depth_std, gt_range_m=want))
         rec["rescored_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.save()

@@ -257,6 +257,14 @@ def test_gt_range_rescores_cached_runs_without_rerunning(bundle, tmp_path, fake_
         assert rec["gt_range_share"] == pytest.approx(mask.sum() / inner.sum(), rel=1e-9)
     assert second["gt_range_m"] == [lo, hi]
     assert f"true depth {lo:g}-{hi:g} m" in (tmp_path / "table.md").read_text()
+    # a method of an earlier invocation that this one did not ask for is shown too,
+    # and scored on this invocation's range like the rest
+    opts.methods, opts.gt_range_m = ["zavg"], None
+    third = run_compare([bundle], tmp_path, opts, report=False)
+    fake = main_record(third, "tiny", "fake")
+    assert (fake["gt_min_depth_m"], fake["gt_max_depth_m"]) == (0.15, 0.65)
+    assert fake["gt_mae_mm"] == pytest.approx(rec0["fake"]["gt_mae_mm"], rel=1e-9)
+    assert fake["finished_at"] == rec0["fake"]["finished_at"]
 
 
 def test_cli_compare_gt_range_checked(bundle, tmp_path, capsys):

@@ -500,8 +500,8 @@ def quick_config() -> NeuralConfig:
     tabletop 16.4, motorcycle 14.7 mm against 1.4, 13.3, 9.7 mm with it; with exact
     poses it costs 3-12 %, docs/neural-solver.md). The patch loss uses adaptive
     support (``train.support``): the fixed patch moved depth edges outward onto the
-    background, and adaptive support lowered the GT error on all eight of our
-    480x360 bundles measured (2-9 %; +1.4 % on the independent renderer's sphere,
+    background, and adaptive support lowered the GT error on all ten of our
+    480x360 bundles measured (2-13 %; +1.4 % on the independent renderer's sphere,
     docs/neural-solver.md). ``paper`` and ``official``
     keep the paper's trusted poses and fixed patch weights.
     """

@@ -543,10 +543,10 @@ class Harness:
         self._ran: set[str] = set()  # ids run in this session (--force runs each once)
         self.results.setdefault("main", {})
         self.results.setdefault("ablations", {})
-        from compare.commands.bundle_tools import gt_range_of
+        from hndr_classic.metrics import evaluation_range
 
         # the report's maps and region tables count the pixels the records' metrics do
-        self.results["gt_range_m"] = list(gt_range_of(options.gt_range_m))
+        self.results["gt_range_m"] = list(evaluation_range(options.gt_range_m))
 
     def save(self) -> None:
         write_json(self.out_dir / "results.json", self.results)
@@ -625,7 +625,7 @@ class Harness:
         """Run (or reuse) every job; return their run ids in order."""
         from hndr_classic.progress import progress_bar
 
-        todo, seen = [], set()
+        todo, seen, rescored = [], set(), False
         for j in jobs:  # identical requests (e.g. ablation "all frames" = main) run once
             jid = self.job_id(j)
             if jid in seen:
@@ -634,7 +634,9 @@ class Harness:
             if (self.options.force and jid not in self._ran) or not self.is_done(j):
                 todo.append(j)
             else:
-                self.rescore(jid)
+                rescored |= self.rescore(jid)
+        if rescored:
+            self.save()
         if self.options.workers is not None or self.options.scheduler is not None:
             self._run_dask(todo)
             return [self.job_id(j) for j in jobs]
@@ -652,30 +654,32 @@ class Harness:
             self._ran.add(self.job_id(job))
         return [self.job_id(j) for j in jobs]
 
-    def rescore(self, run_id: str) -> None:
+    def rescore(self, run_id: str) -> bool:
         """Re-score a cached run whose GT metrics counted another range of true
         depths than ``options.gt_range_m`` (the depth file is kept, so only the GT
-        metrics are recomputed, not the PE). Runs without GT metrics are left alone."""
-        from compare.commands.bundle_tools import gt_depth_metrics, gt_range_of
+        metrics are recomputed, not the PE). Runs without GT metrics are left alone.
+        Returns whether the record changed (the caller saves ``results.json``)."""
+        from compare.commands.bundle_tools import gt_depth_metrics
         from hndr_classic.bundle import load_bundle
-        from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
+        from hndr_classic.metrics import evaluation_range
         from hndr_classic.result import load_depth_file, load_depth_std
 
         rec = self.results["runs"].get(run_id)
         if rec is None or rec.get("status") != OK or "gt_mae_mm" not in rec:
-            return
-        want = gt_range_of(self.options.gt_range_m)
-        had = (rec.get("gt_min_depth_m", GT_MIN_DEPTH_M), rec.get("gt_max_depth_m", GT_MAX_DEPTH_M))
+            return False
+        want = evaluation_range(self.options.gt_range_m)
+        had = ((rec["gt_min_depth_m"], rec["gt_max_depth_m"]) if "gt_min_depth_m" in rec
+               else evaluation_range(None))   # records written before the range was kept
         bundle_info = self.results["bundles"].get(rec.get("bundle"))
         if tuple(map(float, had)) == want or bundle_info is None:
-            return
+            return False
         depth_path = self.out_dir / rec["depth_path"]
         depth = load_depth_file(depth_path)
         depth_std = load_depth_std(depth_path, depth.shape)
         with load_bundle(bundle_info["path"], warn=False) as bundle:
             rec.update(gt_depth_metrics(bundle, depth, depth_std=depth_std, gt_range_m=want))
         rec["rescored_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        self.save()
+        return True
 
     def _run_dask(self, todo: list[Job]) -> None:
         from compare import dask_runner

@@ -478,9 +478,10 @@ def uncertainty_section(figs_dir: Path, bundle: str, depth: np.ndarray, sigma: n
                         gt_range: tuple[float, float] | None = None) -> tuple[list[str], list[str]]:
     """HTML parts and figures (relative paths) of one method's ``depth_std``; the
     pixels counted are those of ``evaluation_mask(gt, *gt_range)`` (default range)."""
-    from hndr_classic.metrics import evaluation_mask, near_depth_edge, uncertainty_metrics
+    from hndr_classic.metrics import (evaluation_mask, evaluation_range, near_depth_edge,
+                                      uncertainty_metrics)
 
-    counted = evaluation_mask(gt, *gt_range) if gt_range is not None else evaluation_mask(gt)
+    counted = evaluation_mask(gt, *evaluation_range(gt_range))
     valid = counted & np.isfinite(depth) & (sigma > 0)
     unc = uncertainty_metrics(depth, sigma, gt, mask=counted)
     err = depth - gt

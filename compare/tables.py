@@ -228,10 +228,10 @@ def ablation_table(results: dict, name: str) -> list[str]:
 def gt_range_m(results: dict) -> tuple[float, float]:
     """The true depths (m) a comparison's GT metrics count (``results["gt_range_m"]``,
     absent in results written before it existed: the default)."""
-    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
+    from hndr_classic.metrics import evaluation_range
 
-    lo, hi = results.get("gt_range_m") or (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
-    return float(lo), float(hi)
+    rng = results.get("gt_range_m")
+    return evaluation_range(tuple(rng) if rng else None)
 
 
 def _gt_range_text(results: dict) -> str:

@@ -49,6 +49,30 @@ def evaluation_mask(
     return mask
 
 
+def evaluation_range(gt_range_m: tuple[float, float] | None = None) -> tuple[float, float]:
+    """The true depths (m) the ground-truth metrics count, checked.
+
+    Parameters
+    ----------
+    gt_range_m : (min, max), optional
+        Metres; ``None`` gives the default ``(GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)``.
+
+    Returns
+    -------
+    lo, hi : float
+
+    Raises
+    ------
+    HndrError
+        Unless ``0 <= min < max``, both finite.
+    """
+    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    lo, hi = float(lo), float(hi)
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
+        raise HndrError(f"gt range: need 0 <= min < max (metres), got {lo}, {hi}")
+    return lo, hi
+
+
 def gt_range_share(
     gt_depth: np.ndarray,
     min_depth: float = GT_MIN_DEPTH_M,

@@ -502,8 +502,8 @@ def quick_config() -> NeuralConfig:
     support (``train.support``): the fixed patch moved depth edges outward onto the
     background, and adaptive support lowered the GT error on all ten of our
     480x360 bundles measured (2-13 %; +1.4 % on the independent renderer's sphere,
-    docs/neural-solver.md). ``paper`` and ``official``
-    keep the paper's trusted poses and fixed patch weights.
+    docs/neural-solver.md). ``paper`` and ``official`` keep the paper's trusted poses
+    and fixed patch weights.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30

@@ -104,3 +104,13 @@ def test_gt_range_share_counts_valid_pixels_outside_the_border():
     assert gt_range_share(gt) == pytest.approx(31 / 63)
     assert gt_range_share(gt, 0.1, 2.0) == 1.0
     assert gt_range_share(np.full((40, 40), np.nan)) == 0.0
+
+
+def test_evaluation_range_default_and_checks():
+    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, evaluation_range
+
+    assert evaluation_range() == (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    assert evaluation_range((1, 3.5)) == (1.0, 3.5)
+    for bad in ((0.7, 0.2), (-0.1, 1.0), (0.2, float("nan")), (0.2, float("inf")), (0.5, 0.5)):
+        with pytest.raises(HndrError, match="gt range"):
+            evaluation_range(bad)

@@ -77,17 +77,6 @@ class GtRangeWarning(UserWarning):
     """The ground-truth evaluation range leaves out most of the bundle's true depths."""
 
 
-def gt_range_of(gt_range_m: tuple[float, float] | None) -> tuple[float, float]:
-    """The evaluation range in metres, checked; ``None`` gives the default 0.15-0.65 m."""
-    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M
-
-    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
-    lo, hi = float(lo), float(hi)
-    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
-        raise HndrError(f"gt range: need 0 <= min < max (metres), got {lo}, {hi}")
-    return lo, hi
-
-
 def gt_depth_metrics(bundle, depth: np.ndarray, depth_std: np.ndarray | None = None,
                      gt_range_m: tuple[float, float] | None = None,
                      fill: np.ndarray | None = None) -> dict:
@@ -119,9 +108,9 @@ def gt_depth_metrics(bundle, depth: np.ndarray, depth_std: np.ndarray | None = N
     import warnings
 
     from hndr_classic.lidar import z_avg
-    from hndr_classic.metrics import evaluation_mask, gt_range_share
+    from hndr_classic.metrics import evaluation_mask, evaluation_range, gt_range_share
 
-    lo, hi = gt_range_of(gt_range_m)
+    lo, hi = evaluation_range(gt_range_m)
     if bundle.gt_depth is None:
         return {}
     if depth_std is not None and depth_std.shape != depth.shape:
@@ -171,8 +160,9 @@ def evaluate_depth(bundle, depth: np.ndarray, frames=None, progress: bool = Fals
     true depths it keeps as ``gt_range_share``.
     """
     from hndr_classic.lidar import z_avg
+    from hndr_classic.metrics import evaluation_range
 
-    gt_range_of(gt_range_m)  # a bad range fails before the photometric pass
+    evaluation_range(gt_range_m)  # a bad range fails before the photometric pass
     if depth_std is not None and depth_std.shape != depth.shape:
         raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
     full = resize_depth(depth, bundle.image_shape)

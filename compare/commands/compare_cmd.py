@@ -71,8 +71,8 @@ def run_compare(bundles, out_dir, options: CompareOptions, ablations=(),
         run_ablation(harness, name, jobs)
     # Runs of other methods from earlier invocations are shown too: score them on
     # this invocation's range of true depths like the rest.
-    for rid in {rid for k in keys for rid in main[k].values()}:
-        harness.rescore(rid)
+    if any([harness.rescore(rid) for rid in {rid for k in keys for rid in main[k].values()}]):
+        harness.save()
     # Only the bundles and ablations of this invocation are shown.
     view = dict(harness.results)
     view["main"] = {k: main[k] for k in keys}

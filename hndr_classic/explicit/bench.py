@@ -100,13 +100,12 @@ def evaluate(bundle_path, out_path, frames="all",
 
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import grey
-    from hndr_classic.metrics import (GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, depth_metrics,
-                                      evaluation_mask)
+    from hndr_classic.metrics import depth_metrics, evaluation_mask, evaluation_range
     from hndr_classic.photometric import photometric_error
     from hndr_classic.result import load_depth_file
 
     b = load_bundle(bundle_path)
-    lo, hi = gt_range_m if gt_range_m is not None else (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    lo, hi = evaluation_range(gt_range_m)
     fr = None if frames == "all" else list(range(int(frames)))
     d_c = load_depth_file(out_path)
     d_z = np.load(str(out_path) + ".zavg.npy")
@@ -176,11 +175,11 @@ def main(argv=None) -> int:
                     help="true depths (m) the GT metrics count (default 0.15 0.65)")
     args = ap.parse_args(argv)
 
-    from compare.commands.bundle_tools import gt_range_of
     from hndr_classic.bundle import load_bundle
+    from hndr_classic.metrics import evaluation_range
 
     try:
-        gt_range = gt_range_of(args.gt_range)
+        gt_range = evaluation_range(args.gt_range)
     except ValueError as exc:
         raise SystemExit(f"--gt-range: {exc}") from None
 

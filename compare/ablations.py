@@ -14,8 +14,9 @@ configuration-free ``zavg`` baseline only takes part in the frame ablation.
 ``presets``   the neural solver's ``official`` (public code), ``paper`` (text), ``quick``
 ``poses``     stored poses vs learned pose corrections (``refine_poses``)
 ``brightness`` per-frame brightness gain and offset vs brightness constancy (classic)
-``lidar-weight`` the paper's LiDAR weight throughout vs a final solve under the LiDAR's
-              measured likelihood (``lidar_weight_final``, classic)
+``lidar-weight`` the paper's LiDAR weight throughout vs the LiDAR's measured likelihood
+              (classic: a final solve, ``lidar_weight_final``; neural: from mid-training
+              on, ``lidar_weight``)
 ============  =====================================================================
 """
 
@@ -44,6 +45,9 @@ class Variant:
         Position on the plot's x axis (patch size); frame ablations plot runtime.
     preset : str, optional
         Method preset of this variant; ``None`` keeps the main comparison's.
+    per_method : tuple of (method, overrides)
+        Config overrides for one method only (the same idea under each solver's own
+        key), applied after ``overrides``.
     """
 
     label: str
@@ -51,6 +55,7 @@ class Variant:
     overrides: tuple = ()
     x: float | None = None
     preset: str | None = None
+    per_method: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -134,10 +139,14 @@ ABLATIONS: dict[str, Ablation] = {
         ),
         Ablation(
             "lidar-weight", "Paper's LiDAR weight vs the LiDAR's measured likelihood",
-            # the explicit solver's final stage; the MLP has no such key and is
-            # reported as not supported
-            (Variant("alpha throughout", overrides=(("lidar_weight_final", "alpha"),)),
-             Variant("final solve, measured", overrides=(("lidar_weight_final", "measured"),))),
+            # each solver under its own key: the explicit solver's final stage, the
+            # MLP's per-sample weight from mid-training on
+            (Variant("alpha throughout",
+                     per_method=(("classic", (("lidar_weight_final", "alpha"),)),
+                                 ("neural", (("lidar_weight", "alpha"),)))),
+             Variant("measured likelihood",
+                     per_method=(("classic", (("lidar_weight_final", "measured"),)),
+                                 ("neural", (("lidar_weight", "measured"),))))),
             uses_config=True,
             expectation="Where the images resolve the depth (depth edges, full resolution) "
                         "the two agree; where they barely do (millimetre relief at 480x360) "
@@ -173,7 +182,8 @@ def variant_job(base: Job, ablation: Ablation, variant: Variant, num_frames: int
     frames = base.frames
     if variant.stride is not None:
         frames = None if variant.stride == 1 else tuple(range(0, num_frames, variant.stride))
-    overrides = tuple(sorted((dict(base.overrides) | dict(variant.overrides)).items()))
+    own = dict(dict(variant.per_method).get(base.method, ()))
+    overrides = tuple(sorted((dict(base.overrides) | dict(variant.overrides) | own).items()))
     preset = variant.preset if variant.preset is not None else base.preset
     return replace(base, frames=frames, overrides=overrides, ablation=ablation.name,
                    variant=variant.label, preset=preset)

@@ -53,7 +53,9 @@ def prepare_trainer(bundle: Bundle, request: RefineRequest, cfg: NeuralConfig | 
         data.rolling = rolling_data(bundle, data.frame_ids, data.shape, t.readout_ms,
                                     t.readout_axis, t.pose_line, device, data.K.dtype)
     z_lidar = None
-    if cfg.train.refine_poses and cfg.train.pose_scale_gauge:   # the gauge's LiDAR depth
+    # the scale gauge's LiDAR depth; the measured LiDAR weight's Z_avg
+    if ((cfg.train.refine_poses and cfg.train.pose_scale_gauge)
+            or cfg.train.lidar_weight == "measured"):
         z_lidar = z_avg(bundle, sorted(set(frames) | {0}))
     trainer = Trainer(data, cfg, seed=request.seed, work_dir=request.work_dir,
                       resume=request.resume, progress=request.progress,
@@ -91,7 +93,7 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     if cfg.train.lidar_init == "constant_1m":   # no-LiDAR ablation: Z = 1 m
         assert bundle.image_shape is not None  # the trainer was built from its frames
         z0 = np.ones(bundle.image_shape, np.float32)
-    elif trainer.z_lidar is not None:   # computed for the scale gauge
+    elif trainer.z_lidar is not None:   # computed for the gauge or the LiDAR weight
         z0 = trainer.z_lidar
     else:
         z0 = z_avg(bundle, sorted(set(frames) | {0}))

@@ -227,6 +227,20 @@ class TrainConfig:
         solver's assumed accuracy class of phone time-of-flight depth).
     gauge_pixels : int
         Textured reference pixels the gauge queries the model at once per epoch.
+    lidar_weight : str
+        ``"alpha"`` (paper, code): the LiDAR term weighs ``alpha`` throughout.
+        ``"measured"``: from epoch ``lidar_weight_start * epochs`` on, each sample's
+        LiDAR term weighs ``max(alpha, sigma_e^2 / (Q_eff n (sigma_L^2 + v_b(x))))``,
+        its likelihood with the photometric noise, the frames' correlation, the
+        phone depth's error and blur footprint measured on the bundle at that
+        epoch, and ``v_b`` the phone depth's own variance over its blur footprint
+        (large at depth edges, which stay photometric): ``hndr_neural/lidar_likelihood.py``.
+        Without a phone depth (``lidar_init = "constant_1m"``, the no-LiDAR
+        ablation) there is nothing to measure and ``alpha`` stays.
+    lidar_weight_start : float
+        Fraction of the epochs trained with ``alpha`` before the measurement: the
+        depth must have followed the photometry (and the scale gauge have read the
+        path scale from it) for the phone depth's error to be measurable.
     """
 
     epochs: int = 200
@@ -263,6 +277,8 @@ class TrainConfig:
     pose_scale_gauge: bool = True
     lidar_scale_sigma: float = 0.01
     gauge_pixels: int = 16384
+    lidar_weight: str = "alpha"
+    lidar_weight_start: float = 0.5
 
 
 @dataclass
@@ -425,6 +441,8 @@ class NeuralConfig:
         _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
         _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
         _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
+        _choice(t.lidar_weight, "train.lidar_weight", ("alpha", "measured"))
+        _num(t.lidar_weight_start, "train.lidar_weight_start", 0.0, 1.0)
         if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
             raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
                               "path's scale by it; it must be positive with pose_scale_gauge")
@@ -502,8 +520,12 @@ def quick_config() -> NeuralConfig:
     support (``train.support``): the fixed patch moved depth edges outward onto the
     background, and adaptive support lowered the GT error on all ten of our
     480x360 bundles measured (2-13 %; +1.4 % on the independent renderer's sphere,
-    docs/neural-solver.md). ``paper`` and ``official`` keep the paper's trusted poses
-    and fixed patch weights.
+    docs/neural-solver.md). From mid-training on, the LiDAR term weighs its measured
+    likelihood (``train.lidar_weight``): with the paper's ``alpha`` the MLP followed
+    photometric noise where the images barely constrain the depth (millimetre
+    relief at 480x360: 1.40 and 1.49 mm against Z_avg's 1.02 and 1.29; measured,
+    1.02 and 1.00). ``paper`` and ``official`` keep the paper's trusted poses, fixed
+    patch weights and ``alpha``.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30
@@ -512,6 +534,7 @@ def quick_config() -> NeuralConfig:
     cfg.train.num_samples = 4096
     cfg.train.refine_poses = True
     cfg.train.support = "adaptive"
+    cfg.train.lidar_weight = "measured"
     return cfg
 
 

@@ -40,6 +40,7 @@ from hndr_classic.explicit.poses import combined_scale, lidar_scale
 from hndr_classic.progress import progress_bar
 from hndr_neural.config import NeuralConfig
 from hndr_neural.data import FrameData
+from hndr_neural.lidar_likelihood import LidarLikelihood
 from hndr_neural.geometry import (
     PatchWindow,
     bilinear_sample,
@@ -429,7 +430,7 @@ def adaptive_support_weights(patch_ref: torch.Tensor, weights: torch.Tensor,
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
                   win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
-                  ) -> StepResult | None:
+                  alpha_map: torch.Tensor | None = None) -> StepResult | None:
     """Loss of one backward-forward projection step on query row ``row``.
 
     Parameters
@@ -448,11 +449,16 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         :func:`hndr_neural.geometry.window_offsets` for the working width.
     bands : (L,) tensor, optional
         Coarse-to-fine weights of the encoding (:func:`band_weights`).
+    alpha_map : (H*W,) tensor, optional
+        Per-pixel LiDAR weight on the working grid (``train.lidar_weight =
+        "measured"``, :func:`hndr_neural.lidar_likelihood.alpha_map`), sampled at
+        each sample's reference pixel; ``None``: ``train.alpha`` everywhere.
 
     Returns
     -------
     StepResult or None
-        ``None`` if no sample stayed inside both images.
+        ``None`` if no sample stayed inside both images. Its ``lidar`` is the
+        unweighted mean squared depth difference (the loss log's column).
     """
     t = cfg.train
     dev = data.images.device
@@ -548,8 +554,13 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     # degenerate one (a point behind the camera) cannot put NaN into the weights.
     zero = photo_each.new_zeros(())
     photo = torch.where(valid, photo_each, zero).sum() / n_valid
-    lidar = torch.where(valid, (points_fq[:, 2] - z_q).square(), zero).sum() / n_valid
-    loss = photo + t.alpha * lidar
+    sq = (points_fq[:, 2] - z_q).square()
+    lidar = torch.where(valid, sq, zero).sum() / n_valid
+    if alpha_map is None:
+        loss = photo + t.alpha * lidar
+    else:
+        a_s, _ = bilinear_sample(alpha_map, data.shape, u_r.detach(), v_r.detach())
+        loss = photo + torch.where(valid, a_s * sq, zero).sum() / n_valid
     if refine:
         s_pix = t.pose_noise_px / 255.0
         loss = loss + model.pose_prior(row) * (2.0 * s_pix**2 / (3.0 * M))
@@ -667,6 +678,11 @@ class Trainer:
         self.z_lidar = z_lidar
         if self.gauge:
             self.gauge_u, self.gauge_v, self.gauge_z = gauge_pixels(data, cfg, conf0, z_lidar)
+        #: ``train.lidar_weight = "measured"``: the measurement (``None`` before it,
+        #: or where it found too few pixels) and its per-pixel weight map.
+        self.lidar_likelihood: LidarLikelihood | None = None
+        self.lidar_measured = False
+        self.alpha_map: torch.Tensor | None = None
         self.epoch = 0
         self.history: list[dict] = []
         if resume:
@@ -691,6 +707,9 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "history": self.history,
+            "lidar_measured": self.lidar_measured,
+            "lidar_likelihood": (self.lidar_likelihood.state()
+                                 if self.lidar_likelihood is not None else None),
         }
 
     def save_checkpoint(self) -> None:
@@ -729,6 +748,11 @@ class Trainer:
             raise HndrError(f"{path}: checkpoint does not fit this model ({first})") from None
         self.epoch = state["epoch"]
         self.history = list(state["history"])
+        self.lidar_measured = bool(state.get("lidar_measured", False))
+        lik = state.get("lidar_likelihood")
+        if lik is not None:
+            self.lidar_likelihood = LidarLikelihood.from_state(lik)
+            self.alpha_map = self._alpha_map(self.lidar_likelihood)
 
     def write_loss_log(self) -> None:
         if self.work_dir is None or not self.cfg.runtime.log_csv or not self.history:
@@ -775,11 +799,117 @@ class Trainer:
         self.model.path_scale.div_(g)
         return {"lidar_scale": s_l, "path_scale": float(self.model.path_scale)}
 
+    # ---------------------------------------------------- the LiDAR's likelihood
+    def _phone_depth_maps(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """``Z_avg`` on the working grid, the phone depth's edge blur there (pixels,
+        measured on the reference's phone depth, 2 depth cells where it has no edge)
+        and its variance over that footprint (m^2, (H, W))."""
+        import cv2
+
+        from hndr_classic.explicit.uncertainty import lidar_local_variance
+        from hndr_classic.lidar import edge_blur_sigma_px
+
+        H, W = self.data.shape
+        h, w = self.data.depth_shape
+        z: np.ndarray
+        if self.z_lidar is not None:
+            z = np.asarray(self.z_lidar, np.float32)
+            if z.shape != (H, W):
+                z = np.asarray(cv2.resize(z, (W, H), interpolation=cv2.INTER_AREA))
+        else:
+            z = np.asarray(cv2.resize(self.data.depths[0].reshape(h, w).cpu().numpy(), (W, H),
+                                      interpolation=cv2.INTER_LINEAR))
+        blur = edge_blur_sigma_px(self.data.depths[0].reshape(h, w).cpu().numpy())
+        blur_px = (2.0 if blur is None else blur) * W / w
+        return z.astype(np.float64), blur_px, lidar_local_variance(z, blur_px)
+
+    def _alpha_map(self, lik: LidarLikelihood) -> torch.Tensor:
+        from hndr_neural.lidar_likelihood import alpha_map
+
+        _, _, blur_var = self._phone_depth_maps()
+        a = alpha_map(lik, blur_var, self.cfg.train.alpha)
+        return torch.from_numpy(a.reshape(-1)).to(self.device, self.data.K.dtype)
+
+    def _frame_scores(self, u, v, z, row: int):
+        """Patch MSE ``e_q`` (loss units) of reference pixels ``u, v`` at depth ``z``
+        in query row ``row`` and its derivative ``b_q = d e_q / dz`` along the
+        reference ray (global-shutter geometry), with the validity mask."""
+        data, K = self.data, self.cfg.train.patch_size
+        with torch.no_grad():
+            T_qr, _ = relative_poses(self.model, data, row)
+            patch_r, valid_r = sample_patches_window(data.images[0], data.shape, u, v, K,
+                                                     self.win_offsets)
+        dz = torch.zeros_like(z, requires_grad=True)
+        with torch.enable_grad():
+            points_q = transform_points(T_qr.detach(), unproject(u, v, z + dz, data.K[0]))
+            uq, vq = project(points_q, data.K[row])
+            patch_q, valid_q = sample_patches_window(data.images[row], data.shape, uq, vq, K,
+                                                     self.win_offsets)
+            e = weighted_patch_ssd(patch_q, patch_r, self.weights) * (1.0 / (3 * 255.0**2))
+            (b,) = torch.autograd.grad(e.sum(), dz)
+        return e.detach(), b.detach(), valid_r & valid_q & (points_q[:, 2].detach() > 0)
+
+    def measure_lidar_likelihood(self, max_frames: int = 6) -> LidarLikelihood | None:
+        """Measure what ``train.lidar_weight = "measured"`` needs and set the weight
+        map (:mod:`hndr_neural.lidar_likelihood`).
+
+        On the textured reference pixels of the scale gauge (:func:`gauge_pixels`)
+        away from depth edges: the phone depth's error against the model's depth;
+        on up to ``max_frames`` evenly spread query frames, the median frame-averaged
+        patch MSE and the frames' score correlation. ``None`` (and ``alpha`` stays)
+        where fewer than 100 pixels qualify.
+        """
+        from hndr_neural.lidar_likelihood import (
+            MIN_PIXELS, LidarLikelihood, edge_pixels, effective_frames,
+            frame_score_correlation, phone_depth_sigma)
+
+        self.lidar_measured = True
+        data, cfg = self.data, self.cfg
+        z_work, blur_px, _ = self._phone_depth_maps()
+        conf0 = initial_confidence(data.image_ref, cfg.confidence)
+        u, v, zl = gauge_pixels(data, cfg, conf0, self.z_lidar)
+        far = ~edge_pixels(z_work, blur_px)[v.long().cpu().numpy(), u.long().cpu().numpy()]
+        keep = torch.from_numpy(far).to(u.device)
+        u, v, zl = u[keep], v[keep], zl[keep]
+        if u.numel() < MIN_PIXELS:
+            return None
+        was_training = self.model.training
+        self.model.eval()
+        with torch.no_grad():
+            z, _ = query_depth(self.model, data, cfg, u, v, zl,
+                               bands=band_weights(cfg, self.epoch, self.device))
+        self.model.train(was_training)
+        sigma_l = phone_depth_sigma(z.double().cpu().numpy(), zl.double().cpu().numpy())
+        nq = data.num_query
+        rows = sorted({1 + round(i * (nq - 1) / max(max_frames - 1, 1))
+                       for i in range(min(max_frames, nq))})
+        es, bs, oks = zip(*(self._frame_scores(u, v, z, r) for r in rows))
+        ok = torch.stack(oks).all(dim=0)
+        if sigma_l is None or not sigma_l > 0 or int(ok.sum()) < MIN_PIXELS:
+            return None
+        sigma_e2 = float(torch.stack(es)[:, ok].mean(dim=0).median())
+        rho = frame_score_correlation(list(bs), list(oks))
+        h, w = data.depth_shape
+        H, W = data.shape
+        footprint = 2.0 * math.pi * (blur_px * w / W) ** 2 * (H * W) / (h * w)
+        q_eff = effective_frames(nq, rho)
+        alpha_flat = sigma_e2 / (q_eff * footprint * sigma_l ** 2)
+        lik = LidarLikelihood(sigma_e2=sigma_e2, sigma_l_m=sigma_l, rho=rho, q_eff=q_eff,
+                              footprint_px=footprint, blur_px=blur_px,
+                              alpha_flat=max(alpha_flat, cfg.train.alpha), pixels=int(ok.sum()))
+        self.lidar_likelihood = lik
+        self.alpha_map = self._alpha_map(lik)
+        return lik
+
     def train_epoch(self) -> dict:
         """One pass over the query frames (batch 1), then the median filter of ``C``
         and the learning-rate decay."""
         cfg = self.cfg
         t0 = time.perf_counter()
+        if (cfg.train.lidar_weight == "measured" and cfg.train.lidar_init == "lidar"
+                and not self.lidar_measured
+                and self.epoch >= round(cfg.train.lidar_weight_start * cfg.train.epochs)):
+            self.measure_lidar_likelihood()
         gen = epoch_generator(self.seed, self.epoch)
         nq = self.data.num_query
         order = (torch.randperm(nq, generator=gen) if cfg.train.shuffle
@@ -791,7 +921,7 @@ class Trainer:
         bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
             res = training_step(self.model, self.data, row, cfg, gen, self.weights,
-                                self.win_offsets, bands)
+                                self.win_offsets, bands, self.alpha_map)
             if res is None:
                 continue
             self.optimizer.zero_grad(set_to_none=True)
@@ -823,6 +953,11 @@ class Trainer:
             "seconds": time.perf_counter() - t0,
             **gauge_row,
         }
+        if cfg.train.lidar_weight == "measured":   # the same columns in every row
+            lik = self.lidar_likelihood
+            row.update(lik.as_row() if lik is not None else
+                       {"lidar_sigma_mm": math.nan, "alpha_measured": math.nan,
+                        "frame_rho": math.nan})
         self.history.append(row)
         return row
 

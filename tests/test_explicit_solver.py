@@ -244,17 +244,30 @@ def test_lidar_weight_ablation_and_config():
     from hndr_classic.explicit.config import load_config
     from hndr_neural.config import load_config as neural_config
 
+    from compare.ablations import variant_job
+    from compare.harness import Job
+
     assert parse_ablations(["lidar-weight"]) == ["lidar-weight"]
-    v = {x.label: dict(x.overrides) for x in ABLATIONS["lidar-weight"].variants}
-    assert v == {"alpha throughout": {"lidar_weight_final": "alpha"},
-                 "final solve, measured": {"lidar_weight_final": "measured"}}
+    abl = ABLATIONS["lidar-weight"]
+    # each solver gets the variant under its own key, merged with the main job's
+    want = {"classic": {"alpha throughout": {"lidar_weight_final": "alpha", "x": 1},
+                        "measured likelihood": {"lidar_weight_final": "measured", "x": 1}},
+            "neural": {"alpha throughout": {"lidar_weight": "alpha", "x": 1},
+                       "measured likelihood": {"lidar_weight": "measured", "x": 1}}}
+    for method, per in want.items():
+        base = Job(bundle="b.npz", bundle_key="b", method=method, target="m:f",
+                   overrides=(("x", 1),))
+        got = {x.label: dict(variant_job(base, abl, x, 8).overrides) for x in abl.variants}
+        assert got == per
+    for over in (per["alpha throughout"], per["measured likelihood"]):
+        neural_config("quick", None, {k: v for k, v in over.items() if k != "x"})
     assert load_config().lidar_weight_final == "measured"
     with pytest.raises(ConfigError, match="lidar_weight_final"):
         load_config(overrides={"lidar_weight_final": "double"})
     with pytest.raises(ConfigError, match="final_iterations"):
         load_config(overrides={"final_iterations": -1})
-    with pytest.raises(ConfigError, match="lidar_weight_final"):   # harness: "not supported"
-        neural_config("quick", None, v["alpha throughout"])
+    with pytest.raises(ConfigError, match="lidar_weight_final"):   # not the MLP's key
+        neural_config("quick", None, {"lidar_weight_final": "alpha"})
 
 
 def test_deterministic(bundle):

@@ -168,6 +168,14 @@ class TrainConfig:
         (Yoon and Kweon, CVPR 2005). A patch centred on the background next to a
         textured foreground otherwise matches at the foreground's disparity and the
         edge moves outward ("foreground fattening").
+    robust : str
+        ``"none"`` (paper, code): the loss is the patch MSE itself. ``"cauchy"``: each
+        sample's patch MSE ``e`` enters as ``s^2 log(1 + e / s^2)``, ``s^2 =
+        robust_scale`` times the step's median ``e`` (the explicit solver's robust
+        loss and scale): a sample whose patch is occluded in the query frame, or
+        lies on the other side of a depth edge there, stops dominating the step.
+    robust_scale : float
+        ``s^2`` in medians of the step's patch MSE (4, the explicit solver's).
     support_colour_scale : float or None
         ``gamma`` (0-255 units); ``None`` = measured per step, the median of
         ``d_k`` over the step's reference patches (the image's own contrast).
@@ -260,6 +268,8 @@ class TrainConfig:
     loss_weights: str = "gaussian"
     support: str = "fixed"
     support_colour_scale: float | None = None
+    robust: str = "none"
+    robust_scale: float = 4.0
     out_of_bounds: str = "drop"
     sample_region: str = "inside"
     refined_intrinsics: str = "own"
@@ -418,6 +428,8 @@ class NeuralConfig:
         _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
         _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
         _choice(t.support, "train.support", ("fixed", "adaptive"))
+        _choice(t.robust, "train.robust", ("none", "cauchy"))
+        _num(t.robust_scale, "train.robust_scale", 0.0, None, strict_low=True)
         if t.support_colour_scale is not None:
             _num(t.support_colour_scale, "train.support_colour_scale", 0.0, None,
                  strict_low=True)
@@ -524,8 +536,12 @@ def quick_config() -> NeuralConfig:
     likelihood (``train.lidar_weight``): with the paper's ``alpha`` the MLP followed
     photometric noise where the images barely constrain the depth (millimetre
     relief at 480x360: 1.40 and 1.49 mm against Z_avg's 1.02 and 1.29; measured,
-    1.02 and 1.00). ``paper`` and ``official`` keep the paper's trusted poses, fixed
-    patch weights and ``alpha``.
+    1.02 and 1.00). The patch loss is robust (``train.robust``, the explicit
+    solver's Cauchy loss and scale): a sample occluded in its query frame no longer
+    pulls a background pixel to the foreground (tabletop mean error 1.3-1.8 mm
+    closer to 0 on four bundles, GT MAE -5 % to +6 % over ten). ``paper`` and
+    ``official`` keep the paper's trusted poses, fixed patch weights, ``alpha`` and
+    the plain patch MSE.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30
@@ -535,6 +551,7 @@ def quick_config() -> NeuralConfig:
     cfg.train.refine_poses = True
     cfg.train.support = "adaptive"
     cfg.train.lidar_weight = "measured"
+    cfg.train.robust = "cauchy"
     return cfg
 
 

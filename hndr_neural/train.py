@@ -554,17 +554,43 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     # degenerate one (a point behind the camera) cannot put NaN into the weights.
     zero = photo_each.new_zeros(())
     photo = torch.where(valid, photo_each, zero).sum() / n_valid
+    photo_loss = (robust_patch_mean(photo_each, valid, t.robust_scale)
+                  if t.robust == "cauchy" else photo)
     sq = (points_fq[:, 2] - z_q).square()
     lidar = torch.where(valid, sq, zero).sum() / n_valid
     if alpha_map is None:
-        loss = photo + t.alpha * lidar
+        loss = photo_loss + t.alpha * lidar
     else:
         a_s, _ = bilinear_sample(alpha_map, data.shape, u_r.detach(), v_r.detach())
-        loss = photo + torch.where(valid, a_s * sq, zero).sum() / n_valid
+        loss = photo_loss + torch.where(valid, a_s * sq, zero).sum() / n_valid
     if refine:
         s_pix = t.pose_noise_px / 255.0
         loss = loss + model.pose_prior(row) * (2.0 * s_pix**2 / (3.0 * M))
     return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
+
+
+def robust_patch_mean(photo_each: torch.Tensor, valid: torch.Tensor,
+                      scale: float) -> torch.Tensor:
+    """Mean Cauchy loss ``s^2 log(1 + e / s^2)`` of the valid samples' patch MSEs.
+
+    Parameters
+    ----------
+    photo_each : (M,) tensor
+        Each sample's patch MSE ``e``.
+    valid : (M,) bool tensor
+        At least one ``True``.
+    scale : float
+        ``s^2 = scale * median(e over the valid samples)`` (no gradient through it).
+
+    Returns
+    -------
+    loss : () tensor
+        Equal to the plain mean where every ``e << s^2``; a sample far above the
+        median adds only logarithmically (``train.robust = "cauchy"``).
+    """
+    s2 = (scale * photo_each.detach()[valid].median()).clamp_min(1e-12)
+    zero = photo_each.new_zeros(())
+    return torch.where(valid, s2 * torch.log1p(photo_each / s2), zero).sum() / int(valid.sum())
 
 
 def cpu_threads(requested: int) -> int:

@@ -105,6 +105,12 @@ def test_config_checks():
     with pytest.raises(ConfigError, match="lidar_weight_start"):
         load_config("quick", overrides={"lidar_weight_start": 1.5})
     assert load_config("quick").train.lidar_weight == "measured"
+    assert load_config("quick").train.robust == "cauchy"
+    assert load_config("paper").train.robust == "none" == load_config("official").train.robust
+    with pytest.raises(ConfigError, match="train.robust"):
+        load_config("quick", overrides={"robust": "huber"})
+    with pytest.raises(ConfigError, match="robust_scale"):
+        load_config("quick", overrides={"robust_scale": 0.0})
     assert load_config("paper").train.lidar_weight == "alpha"
     assert load_config("official").train.lidar_weight == "alpha"
 
@@ -178,3 +184,37 @@ def test_no_lidar_ablation_keeps_alpha(bundle):
     rows = tr.train()
     assert tr.lidar_likelihood is None and tr.alpha_map is None
     assert all(math.isnan(r["alpha_measured"]) for r in rows)
+
+
+def test_robust_patch_mean_hand_values():
+    from hndr_neural.train import robust_patch_mean
+
+    e = torch.tensor([1.0, 1.0, 1.0, 100.0, 1e6], dtype=torch.float64)
+    valid = torch.tensor([True, True, True, True, False])
+    # median of the valid 1, 1, 1, 100 is 1 -> s^2 = 4
+    want = (3 * 4 * math.log(1.25) + 4 * math.log(26.0)) / 4
+    assert float(robust_patch_mean(e, valid, 4.0)) == pytest.approx(want)
+    # equal residuals sit at s^2 / 4: the loss is 4 log(1.25) = 0.89 of the plain mean,
+    # whatever their size (the scale follows the data)
+    for level in (1e-6, 1e-3):
+        flat = torch.full((8,), level, dtype=torch.float64)
+        loss = robust_patch_mean(flat, torch.ones(8, dtype=torch.bool), 4.0)
+        assert float(loss) == pytest.approx(level * 4 * math.log(1.25), rel=1e-12)
+    x = e.clone().requires_grad_(True)
+    robust_patch_mean(x, valid, 4.0).backward()
+    assert float(x.grad[3]) == pytest.approx(1 / (1 + 25) / 4)   # d/de = 1 / (1 + e / s^2) / n
+    assert float(x.grad[4]) == 0.0
+
+
+def test_cauchy_step_is_bounded_by_the_plain_one(bundle):
+    """Same draws: the robust step's loss is below the plain one's (log(1 + x) <= x),
+    while the logged photometric mean is the same plain MSE."""
+    plain = _trainer(bundle, robust="none")
+    robust = _trainer(bundle, robust="cauchy")
+    a = training_step(plain.model, plain.data, 3, plain.cfg, epoch_generator(0, 1),
+                      plain.weights, plain.win_offsets)
+    b = training_step(robust.model, robust.data, 3, robust.cfg, epoch_generator(0, 1),
+                      robust.weights, robust.win_offsets)
+    assert a is not None and b is not None
+    assert float(b.photometric) == pytest.approx(float(a.photometric), rel=1e-12)
+    assert float(b.loss.detach()) < float(a.loss.detach())

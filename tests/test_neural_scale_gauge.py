@@ -140,8 +140,12 @@ def test_gauge_restores_a_known_path_scale_error(bundle):
     ok = np.isfinite(gt)
     out = {}
     for gauge in (True, False):
+        # the paper's LiDAR weight and plain MSE, to see the gauge alone: with the
+        # measured weight the LiDAR pins the depth hard enough that the uncorrected
+        # path scale is pushed back too (1.048 against the gauge's 1.044)
         cfg = load_config("quick", overrides={**FAST, "epochs": 12, "refine_poses": True,
-                                              "pose_scale_gauge": gauge})
+                                              "pose_scale_gauge": gauge,
+                                              "lidar_weight": "alpha", "robust": "none"})
         data = _scaled_path(build_frame_data(bundle, list(range(1, bundle.num_frames)), 1), 0.94)
         T_short = data.T_qry_from_ref.double().numpy().copy()
         tr = Trainer(data, cfg, seed=0, progress=False, z_lidar=z0)

@@ -108,8 +108,13 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
     z0 = z_avg(b)
     pe0 = photometric_error(b, z0).mae
     assert photometric_error(b, b.gt_depth).mae < 0.85 * pe0   # the bundle has signal
-    res = refine_neural(b, RefineRequest(preset="quick", overrides={**FAST, "epochs": 6},
-                                         progress=False))
+    # the paper's LiDAR weight and plain MSE: the test is about the photometric
+    # training itself. (quick's measured weight pins this bundle's depth to its phone
+    # depth from epoch 3 on, on purpose; its Cauchy loss, which discounts the samples
+    # with the largest residuals, reaches PE 2.024 in these 6 epochs, above the 0.95 x
+    # Z_avg = 1.993 asked here.)
+    res = refine_neural(b, RefineRequest(preset="quick", progress=False, overrides={
+        **FAST, "epochs": 6, "lidar_weight": "alpha", "robust": "none"}))
     assert res.method == "neural" and res.depth.shape == b.image_shape
     pe1 = photometric_error(b, res.depth).mae
     assert pe1 < 0.95 * pe0

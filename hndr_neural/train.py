@@ -875,28 +875,35 @@ class Trainer:
             (b,) = torch.autograd.grad(e.sum(), dz)
         return e.detach(), b.detach(), valid_r & valid_q & (points_q[:, 2].detach() > 0)
 
+    def _measurement_pixels(self, z_work: np.ndarray, blur_px: float):
+        """The scale gauge's textured reference pixels (:func:`gauge_pixels`) away
+        from depth edges (:func:`~hndr_neural.lidar_likelihood.edge_pixels`):
+        ``u, v`` and ``Z_avg`` there, (P,) tensors."""
+        from hndr_neural.lidar_likelihood import edge_pixels
+
+        conf0 = initial_confidence(self.data.image_ref, self.cfg.confidence)
+        u, v, zl = gauge_pixels(self.data, self.cfg, conf0, self.z_lidar)
+        far = ~edge_pixels(z_work, blur_px)[v.long().cpu().numpy(), u.long().cpu().numpy()]
+        keep = torch.from_numpy(far).to(u.device)
+        return u[keep], v[keep], zl[keep]
+
     def measure_lidar_likelihood(self, max_frames: int = 6) -> LidarLikelihood | None:
         """Measure what ``train.lidar_weight = "measured"`` needs and set the weight
         map (:mod:`hndr_neural.lidar_likelihood`).
 
-        On the textured reference pixels of the scale gauge (:func:`gauge_pixels`)
-        away from depth edges: the phone depth's error against the model's depth;
-        on up to ``max_frames`` evenly spread query frames, the median frame-averaged
-        patch MSE and the frames' score correlation. ``None`` (and ``alpha`` stays)
-        where fewer than 100 pixels qualify.
+        On the textured reference pixels away from depth edges
+        (:meth:`_measurement_pixels`): the phone depth's error against the model's
+        depth; on up to ``max_frames`` evenly spread query frames, the median
+        frame-averaged patch MSE and the frames' score correlation. ``None`` (and
+        ``alpha`` stays) where fewer than 100 pixels qualify.
         """
         from hndr_neural.lidar_likelihood import (
-            MIN_PIXELS, LidarLikelihood, edge_pixels, effective_frames,
-            frame_score_correlation, phone_depth_sigma)
+            MIN_PIXELS, effective_frames, frame_score_correlation, phone_depth_sigma)
 
         self.lidar_measured = True
         data, cfg = self.data, self.cfg
         z_work, blur_px, _ = self._phone_depth_maps()
-        conf0 = initial_confidence(data.image_ref, cfg.confidence)
-        u, v, zl = gauge_pixels(data, cfg, conf0, self.z_lidar)
-        far = ~edge_pixels(z_work, blur_px)[v.long().cpu().numpy(), u.long().cpu().numpy()]
-        keep = torch.from_numpy(far).to(u.device)
-        u, v, zl = u[keep], v[keep], zl[keep]
+        u, v, zl = self._measurement_pixels(z_work, blur_px)
         if u.numel() < MIN_PIXELS:
             return None
         was_training = self.model.training
@@ -913,11 +920,11 @@ class Trainer:
         ok = torch.stack(oks).all(dim=0)
         if sigma_l is None or not sigma_l > 0 or int(ok.sum()) < MIN_PIXELS:
             return None
+        (h, w), (H, W) = data.depth_shape, data.shape
+        # the blur footprint's depth cells, in working pixels
+        footprint = 2.0 * math.pi * (blur_px * w / W) ** 2 * (H * W) / (h * w)
         sigma_e2 = float(torch.stack(es)[:, ok].mean(dim=0).median())
         rho = frame_score_correlation(list(bs), list(oks))
-        h, w = data.depth_shape
-        H, W = data.shape
-        footprint = 2.0 * math.pi * (blur_px * w / W) ** 2 * (H * W) / (h * w)
         q_eff = effective_frames(nq, rho)
         alpha_flat = sigma_e2 / (q_eff * footprint * sigma_l ** 2)
         lik = LidarLikelihood(sigma_e2=sigma_e2, sigma_l_m=sigma_l, rho=rho, q_eff=q_eff,

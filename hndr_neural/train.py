@@ -554,7 +554,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
     # degenerate one (a point behind the camera) cannot put NaN into the weights.
     zero = photo_each.new_zeros(())
     photo = torch.where(valid, photo_each, zero).sum() / n_valid
-    photo_loss = (robust_patch_mean(photo_each, valid, t.robust_scale)
+    photo_loss = (robust_patch_mean(photo_each, valid, t.robust_scale, n_valid)
                   if t.robust == "cauchy" else photo)
     sq = (points_fq[:, 2] - z_q).square()
     lidar = torch.where(valid, sq, zero).sum() / n_valid
@@ -570,7 +570,7 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
 
 
 def robust_patch_mean(photo_each: torch.Tensor, valid: torch.Tensor,
-                      scale: float) -> torch.Tensor:
+                      scale: float, n_valid: int | None = None) -> torch.Tensor:
     """Mean Cauchy loss ``s^2 log(1 + e / s^2)`` of the valid samples' patch MSEs.
 
     Parameters
@@ -581,6 +581,8 @@ def robust_patch_mean(photo_each: torch.Tensor, valid: torch.Tensor,
         At least one ``True``.
     scale : float
         ``s^2 = scale * median(e over the valid samples)`` (no gradient through it).
+    n_valid : int, optional
+        ``valid.sum()`` if the caller has it (saves a device sync).
 
     Returns
     -------
@@ -590,7 +592,8 @@ def robust_patch_mean(photo_each: torch.Tensor, valid: torch.Tensor,
     """
     s2 = (scale * photo_each.detach()[valid].median()).clamp_min(1e-12)
     zero = photo_each.new_zeros(())
-    return torch.where(valid, s2 * torch.log1p(photo_each / s2), zero).sum() / int(valid.sum())
+    n = int(valid.sum()) if n_valid is None else n_valid
+    return torch.where(valid, s2 * torch.log1p(photo_each / s2), zero).sum() / n
 
 
 def cpu_threads(requested: int) -> int:

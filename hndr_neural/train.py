@@ -952,7 +952,7 @@ class Trainer:
                  else torch.arange(nq)) + 1
         lr = self.optimizer.param_groups[0]["lr"]
         zero = torch.zeros((), dtype=self.data.K.dtype, device=self.device)
-        photo_sum, lidar_sum, steps = zero.clone(), zero.clone(), 0
+        photo_sum, lidar_sum, loss_sum, steps = zero.clone(), zero.clone(), zero.clone(), 0
         self.model.train()
         bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
@@ -967,6 +967,7 @@ class Trainer:
                 project_out_path_scale(self.model, self.data)
             photo_sum += res.photometric
             lidar_sum += res.lidar
+            loss_sum += res.loss.detach()
             steps += 1
         if cfg.confidence.median_size > 1 and cfg.confidence.learnable:
             with torch.no_grad():
@@ -983,7 +984,9 @@ class Trainer:
             "epoch": self.epoch,
             "photometric": photometric / n,
             "lidar": lidar / n,
-            "total": (photometric + cfg.train.alpha * lidar) / n,
+            # what the steps minimised: the (robust) photometric term, the (measured)
+            # LiDAR term and, with refine_poses, the pose prior
+            "total": float(loss_sum) / n,
             "lr": lr,
             "steps": steps,
             "seconds": time.perf_counter() - t0,

@@ -218,3 +218,17 @@ def test_cauchy_step_is_bounded_by_the_plain_one(bundle):
     assert a is not None and b is not None
     assert float(b.photometric) == pytest.approx(float(a.photometric), rel=1e-12)
     assert float(b.loss.detach()) < float(a.loss.detach())
+
+
+def test_total_is_the_minimised_loss(bundle):
+    """The loss log's ``total`` is the mean of what the steps minimised: with the
+    paper's loss it is photometric + alpha * lidar, and with quick's robust loss it
+    is below that (log(1 + x) <= x) while ``photometric`` stays the plain MSE."""
+    plain = _trainer(bundle, epochs=1, refine_poses=False, robust="none",
+                     lidar_weight="alpha", alpha=0.2)
+    row = plain.train()[0]
+    assert row["total"] == pytest.approx(row["photometric"] + 0.2 * row["lidar"], rel=1e-6)
+    robust = _trainer(bundle, epochs=1, refine_poses=False, robust="cauchy",
+                      lidar_weight="alpha", alpha=0.2)
+    row = robust.train()[0]
+    assert row["total"] < row["photometric"] + 0.2 * row["lidar"]

@@ -36,12 +36,14 @@ import numpy as np
 import torch
 
 from hndr_classic.errors import HndrError
+from hndr_classic.explicit.uncertainty import effective_frames, kish_correlation, lidar_noise_var
 
 #: Pixels whose phone-depth window (radius 3 blur sigmas) spans more than this
 #: fraction of its nearest depth are near a depth edge and do not measure
 #: ``sigma_L`` (the explicit solver's ``search_min_range_rel``).
 EDGE_RANGE_REL = 0.05
-#: Fewest textured pixels away from edges for a measurement of ``sigma_L``.
+#: Fewest textured pixels away from edges for a measurement (``lidar_noise_var``'s
+#: own minimum for ``sigma_L``).
 MIN_PIXELS = 100
 
 
@@ -119,18 +121,7 @@ def kish_rho(scores: np.ndarray) -> float:
     b = np.asarray(scores, np.float64)
     if b.ndim != 2:
         raise ValueError(f"scores: expected (k, P), got shape {b.shape}")
-    k = b.shape[0]
-    den = float((b * b).sum(axis=0).mean()) if b.size else 0.0
-    if k < 2 or not den > 0:
-        return 0.0
-    f = float((b.sum(axis=0) ** 2).mean()) / den
-    return float(np.clip((f - 1.0) / (k - 1), 0.0, 1.0))
-
-
-def effective_frames(n_frames: int, rho: float) -> float:
-    """Kish's effective count ``Q / (1 + (Q - 1) rho)`` of ``Q`` correlated frames."""
-    q = max(int(n_frames), 1)
-    return q / (1.0 + (q - 1) * float(rho))
+    return kish_correlation(b.sum(axis=0), (b * b).sum(axis=0), b.shape[0])
 
 
 def edge_pixels(z_avg_work: np.ndarray, blur_px: float) -> np.ndarray:
@@ -158,12 +149,12 @@ def edge_pixels(z_avg_work: np.ndarray, blur_px: float) -> np.ndarray:
 
 
 def phone_depth_sigma(z_model: np.ndarray, z_avg: np.ndarray) -> float | None:
-    """``(1.4826 MAD)`` of ``z_model - z_avg`` (metres), ``None`` under :data:`MIN_PIXELS`."""
-    r = np.asarray(z_model, np.float64) - np.asarray(z_avg, np.float64)
-    r = r[np.isfinite(r)]
-    if r.size < MIN_PIXELS:
-        return None
-    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+    """``(1.4826 MAD)`` of ``z_model - z_avg`` (metres), ``None`` under :data:`MIN_PIXELS`
+    (the explicit solver's :func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`,
+    every pixel counted as photometric)."""
+    z = np.asarray(z_model, np.float64)
+    var = lidar_noise_var(z, np.asarray(z_avg, np.float64), np.ones_like(z))
+    return None if var is None else float(np.sqrt(var))
 
 
 def alpha_map(lik: LidarLikelihood, blur_var: np.ndarray, alpha_floor: float) -> np.ndarray:

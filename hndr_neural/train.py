@@ -852,10 +852,14 @@ class Trainer:
         blur_px = (2.0 if blur is None else blur) * W / w
         return z.astype(np.float64), blur_px, lidar_local_variance(z, blur_px)
 
-    def _alpha_map(self, lik: LidarLikelihood) -> torch.Tensor:
+    def _alpha_map(self, lik: LidarLikelihood, blur_var: np.ndarray | None = None
+                   ) -> torch.Tensor:
+        """The per-pixel weight of ``lik`` as a flat working-grid tensor (``blur_var``
+        from :meth:`_phone_depth_maps` where the caller has it)."""
         from hndr_neural.lidar_likelihood import alpha_map
 
-        _, _, blur_var = self._phone_depth_maps()
+        if blur_var is None:
+            _, _, blur_var = self._phone_depth_maps()
         a = alpha_map(lik, blur_var, self.cfg.train.alpha)
         return torch.from_numpy(a.reshape(-1)).to(self.device, self.data.K.dtype)
 
@@ -905,7 +909,7 @@ class Trainer:
 
         self.lidar_measured = True
         data, cfg = self.data, self.cfg
-        z_work, blur_px, _ = self._phone_depth_maps()
+        z_work, blur_px, blur_var = self._phone_depth_maps()
         u, v, zl = self._measurement_pixels(z_work, blur_px)
         if u.numel() < MIN_PIXELS:
             return None
@@ -934,7 +938,7 @@ class Trainer:
                               footprint_px=footprint, blur_px=blur_px,
                               alpha_flat=max(alpha_flat, cfg.train.alpha), pixels=int(ok.sum()))
         self.lidar_likelihood = lik
-        self.alpha_map = self._alpha_map(lik)
+        self.alpha_map = self._alpha_map(lik, blur_var)
         return lik
 
     def train_epoch(self) -> dict:

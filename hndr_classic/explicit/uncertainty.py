@@ -312,6 +312,33 @@ def effective_frames(n_frames: int, rho: float) -> float:
     return q / (1.0 + (q - 1) * rho)
 
 
+def kish_correlation(score_sum: np.ndarray, score_sq_sum: np.ndarray, k: int) -> float:
+    """Mean pairwise correlation of ``k`` frames' scores from their per-pixel sum and
+    sum of squares: ``f = mean (sum_q b_q)^2 / mean sum_q b_q^2 = 1 + (k - 1) rho``.
+
+    Parameters
+    ----------
+    score_sum, score_sq_sum : (P,) arrays
+        ``sum_q b_q`` and ``sum_q b_q^2`` at the ``P`` pixels every frame sees.
+    k : int
+        Frames summed.
+
+    Returns
+    -------
+    rho : float
+        ``(f - 1) / (k - 1)`` clipped to [0, 1]; 0 with fewer than two frames, no
+        pixel or no signal.
+    """
+    sq = np.asarray(score_sq_sum, np.float64)
+    if k < 2 or sq.size == 0:
+        return 0.0
+    den = float(np.mean(sq))
+    if not den > 0:
+        return 0.0
+    f = float(np.mean(np.asarray(score_sum, np.float64) ** 2)) / den
+    return float(np.clip((f - 1.0) / (k - 1), 0.0, 1.0))
+
+
 def likelihood_alpha(noise_var: float, n_frames: int, rho: float, lidar_var: float,
                      pixels_per_cell: float, area: float = 1.0) -> float:
     """The LiDAR weight that makes the objective's LiDAR term its likelihood.
@@ -590,5 +617,4 @@ def frame_residual_correlation(problem, z: np.ndarray, frames, max_frames: int =
         valid &= problem._G(mf) > 0.999
     if valid.sum() < 16:
         return 0.0
-    f = float(np.mean(total[valid] ** 2) / max(np.mean(sq[valid]), 1e-300))
-    return float(np.clip((f - 1.0) / (k - 1), 0.0, 1.0))
+    return kish_correlation(total[valid], sq[valid], k)

@@ -777,7 +777,10 @@ class Trainer:
             raise HndrError(f"{path}: checkpoint does not fit this model ({first})") from None
         self.epoch = state["epoch"]
         self.history = list(state["history"])
-        self.lidar_measured = bool(state.get("lidar_measured", False))
+        measured = state.get("lidar_measured", False)
+        if not isinstance(measured, bool):
+            raise HndrError(f"{path}: checkpoint 'lidar_measured' is not true or false")
+        self.lidar_measured = measured
         lik = state.get("lidar_likelihood")
         if lik is not None:
             self.lidar_likelihood = LidarLikelihood.from_state(lik)

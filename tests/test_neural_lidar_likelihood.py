@@ -175,6 +175,16 @@ def test_training_measures_and_uses_the_weight(bundle, tmp_path):
     assert torch.equal(again.alpha_map, tr.alpha_map)
     assert (tmp_path / "losses.csv").read_text().splitlines()[0].endswith(
         "lidar_sigma_mm,alpha_measured,frame_rho")
+    # a crafted checkpoint record is refused in one line
+    from hndr_neural.train import CHECKPOINT_NAME
+
+    ck = tmp_path / CHECKPOINT_NAME
+    good = torch.load(ck, weights_only=True)
+    for key, value, msg in (("lidar_measured", [1], "'lidar_measured' is not true or false"),
+                            ("lidar_likelihood", {"rho": 0.1}, "lidar_likelihood must have")):
+        torch.save({**good, key: value}, ck)
+        with pytest.raises(HndrError, match=msg):
+            _trainer(bundle, tmp_path, resume=True)
 
 
 def test_no_lidar_ablation_keeps_alpha(bundle):

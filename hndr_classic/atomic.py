@@ -94,19 +94,21 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         prefix=f".{path.name}.", suffix=suffix if suffix is not None else ".tmp",
         dir=path.parent,
     )
-    os.close(fd)
-    tmp_path = Path(tmp)
-    # mkstemp creates the file 0600; give the output the permissions a plain open()
-    # would (0666 less the umask), so renaming does not make it private.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp_path, 0o666 & ~umask)
+    # everything after mkstemp is inside the cleanup: a SIGTERM turned into an
+    # exception (compare.cli) right after the file appears must not leave it behind
     try:
+        os.close(fd)
+        tmp_path = Path(tmp)
+        # mkstemp creates the file 0600; give the output the permissions a plain
+        # open() would (0666 less the umask), so renaming does not make it private.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
         yield tmp_path
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
+            os.unlink(tmp)
         raise
 
 

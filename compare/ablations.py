@@ -138,6 +138,22 @@ ABLATIONS: dict[str, Ablation] = {
                         "weights the pixels that look like the centre (docs/neural-solver.md).",
         ),
         Ablation(
+            "windows", "Centred vs shiftable patch windows",
+            # the MLP's patch loss (train.windows); the explicit solver's plane sweep
+            # has the same choice as the size of its minimum filter over patch centres
+            (Variant("centred",
+                     per_method=(("classic", (("search_shift_px", 1),)),
+                                 ("neural", (("windows", "centred"),)))),
+             Variant("shiftable",
+                     per_method=(("classic", (("search_shift_px", 3),)),
+                                 ("neural", (("windows", "shiftable"),))))),
+            uses_config=True,
+            expectation="A background pixel beside a depth edge takes the foreground's "
+                        "depth when its patch reaches across the edge; a window shifted "
+                        "to its own side does not, so the background side's error and "
+                        "the mean error fall (docs/neural-solver.md).",
+        ),
+        Ablation(
             "lidar-weight", "Paper's LiDAR weight vs the LiDAR's measured likelihood",
             # each solver under its own key: the explicit solver's final stage, the
             # MLP's per-sample weight from mid-training on

@@ -168,6 +168,16 @@ class TrainConfig:
         (Yoon and Kweon, CVPR 2005). A patch centred on the background next to a
         textured foreground otherwise matches at the foreground's disparity and the
         edge moves outward ("foreground fattening").
+    windows : str
+        ``"centred"`` (paper, code): each sample's patch is centred on its pixel.
+        ``"shiftable"``: the patch cost is the lowest of five windows, the whole
+        patch and its left, right, upper and lower halves (each keeping the centre
+        row or column), with the support weights restricted to the window and
+        renormalised (:func:`~hndr_neural.train.shiftable_window_weights`):
+        shiftable windows, as in the explicit solver's plane sweep. A background
+        pixel beside a depth edge is then matched on a window that does not reach
+        across the edge, also where its colours do not tell it from the
+        foreground's.
     robust : str
         ``"none"`` (paper, code): the loss is the patch MSE itself. ``"cauchy"``: each
         sample's patch MSE ``e`` enters as ``s^2 log(1 + e / s^2)``, ``s^2 =
@@ -268,6 +278,7 @@ class TrainConfig:
     loss_weights: str = "gaussian"
     support: str = "fixed"
     support_colour_scale: float | None = None
+    windows: str = "centred"
     robust: str = "none"
     robust_scale: float = 4.0
     out_of_bounds: str = "drop"
@@ -428,6 +439,7 @@ class NeuralConfig:
         _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
         _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
         _choice(t.support, "train.support", ("fixed", "adaptive"))
+        _choice(t.windows, "train.windows", ("centred", "shiftable"))
         _choice(t.robust, "train.robust", ("none", "cauchy"))
         _num(t.robust_scale, "train.robust_scale", 0.0, None, strict_low=True)
         if t.support_colour_scale is not None:
@@ -539,9 +551,13 @@ def quick_config() -> NeuralConfig:
     1.02 and 1.00). The patch loss is robust (``train.robust``, the explicit
     solver's Cauchy loss and scale): a sample occluded in its query frame no longer
     pulls a background pixel to the foreground (tabletop mean error 1.3-1.8 mm
-    closer to 0 on four bundles, GT MAE -5 % to +6 % over ten). ``paper`` and
-    ``official`` keep the paper's trusted poses, fixed patch weights, ``alpha`` and
-    the plain patch MSE.
+    closer to 0 on four bundles, GT MAE -5 % to +6 % over ten). Its windows are
+    shiftable (``train.windows``): the lowest cost of the whole patch and its four
+    halves, so a background pixel at an edge is matched on its own side (tabletop
+    and motorcycle mean error 0.5-1.0 mm closer to 0, GT MAE 0 to -7 % over the
+    bundles measured, docs/neural-solver.md). ``paper`` and ``official`` keep the
+    paper's trusted poses, fixed centred patch weights, ``alpha`` and the plain
+    patch MSE.
     """
     cfg = NeuralConfig(preset="quick")
     cfg.train.epochs = 30
@@ -550,6 +566,7 @@ def quick_config() -> NeuralConfig:
     cfg.train.num_samples = 4096
     cfg.train.refine_poses = True
     cfg.train.support = "adaptive"
+    cfg.train.windows = "shiftable"
     cfg.train.lidar_weight = "measured"
     cfg.train.robust = "cauchy"
     return cfg

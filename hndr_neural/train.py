@@ -427,6 +427,57 @@ def adaptive_support_weights(patch_ref: torch.Tensor, weights: torch.Tensor,
         return w / w.sum(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
+def shiftable_window_masks(patch_size: int) -> torch.Tensor:
+    """The support masks of :func:`shiftable_window_weights` for a ``K x K`` patch.
+
+    Returns
+    -------
+    masks : (5, K*K) tensor
+        The whole patch, then its left, right, upper and lower halves; each half
+        keeps the centre row or column, so every window contains the centre pixel.
+    """
+    K = int(patch_size)
+    c = K // 2
+    col = torch.arange(K).repeat(K)
+    row = torch.arange(K).repeat_interleave(K)
+    full = torch.ones(K * K, dtype=torch.bool)
+    return torch.stack([full, col <= c, col >= c, row <= c, row >= c]).to(torch.float64)
+
+
+def shiftable_window_weights(patch_a: torch.Tensor, patch_b: torch.Tensor,
+                             weights: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Per-sample weights of the window, among ``masks``, whose patch cost is lowest.
+
+    Shiftable windows (as in the explicit solver's plane sweep): a patch centred on
+    the background beside a depth edge also holds foreground pixels, which match
+    only at the foreground's depth and pull the centre there ("foreground
+    fattening"); a half window on the background's side holds none, so the minimum
+    over the windows is the cost of the side the centre belongs to. The gradient of
+    the minimum is the chosen window's, so the caller weighs the patch with these
+    weights and differentiates as usual.
+
+    Parameters
+    ----------
+    patch_a, patch_b : (M, K*K, C) tensors
+    weights : (K*K,) or (M, K*K) tensor
+        The patch weights without windows (fixed or adaptive).
+    masks : (S, K*K) tensor
+        :func:`shiftable_window_masks`.
+
+    Returns
+    -------
+    weights : (M, K*K) tensor
+        No gradient; each row sums to one.
+    """
+    with torch.no_grad():
+        e = (patch_a - patch_b).square().sum(dim=-1)                       # (M, K*K)
+        w = weights if weights.dim() == 2 else weights[None, :].expand(e.shape[0], -1)
+        m = masks.to(w.dtype)                                              # (S, K*K)
+        mass = (w @ m.T).clamp_min(1e-30)                                  # (M, S)
+        best = ((w * e.to(w.dtype)) @ m.T / mass).argmin(dim=-1)           # (M,)
+        return w * m[best] / mass.gather(1, best[:, None])
+
+
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
                   win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
@@ -548,6 +599,9 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         return None
     if t.support == "adaptive":
         weights = adaptive_support_weights(patch_r, weights, t.support_colour_scale)
+    if t.windows == "shiftable":
+        weights = shiftable_window_weights(patch_f.detach(), patch_r, weights,
+                                           shiftable_window_masks(K).to(dev))
     # Weighted squared colour difference, mean over RGB, in [0, 1] units.
     photo_each = weighted_patch_ssd(patch_f, patch_r, weights) * (1.0 / (3 * 255.0**2))
     # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a

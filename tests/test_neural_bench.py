@@ -96,3 +96,29 @@ def test_epoch_vs_commit_script_times_an_exported_commit(tmp_path, capsys):
         assert rows["HEAD:paper"]["ratio"] == 1.0
         assert rows["paper"]["step_s"] > 0 and rows["paper"]["ratio"] > 0
     assert "against HEAD:paper" in capsys.readouterr().out
+
+
+def test_step_variants_script_times_each_variant(tmp_path, capsys):
+    """compare/scripts/neural_step_variants.py: one trainer per variant (its override
+    in effect), a step time each, the first variant the baseline (ratio 1)."""
+    import importlib.util
+    from pathlib import Path
+
+    from compare.tiny_scene import write_tiny_bundle
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "step_variants", root / "compare" / "scripts" / "neural_step_variants.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.parse_variant("windows=shiftable, robust_scale=8,refine_poses=false") == {
+        "windows": "shiftable", "robust_scale": 8, "refine_poses": False}
+    with pytest.raises(SystemExit, match="key=value"):
+        mod.parse_variant("windows")
+    b = write_tiny_bundle(tmp_path / "tiny.npz", num_frames=4)
+    assert mod.main([str(b), "--variant", "windows=centred", "--variant", "windows=shiftable",
+                     "--rounds", "2", "--steps", "1", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if "ratio" in ln]
+    assert len(lines) == 2 and "ratio 1.000" in lines[0] and "windows=shiftable" in lines[1]

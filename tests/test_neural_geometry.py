@@ -289,3 +289,99 @@ def test_adaptive_support_matches_a_background_pixel_on_the_background():
 
     assert best(g) == d_fg                                  # fattened
     assert best(adaptive_support_weights(p_ref, g)) == d_bg  # on its own surface
+
+
+def test_shiftable_window_masks_hand_computed():
+    """Whole patch, then left / right / upper / lower halves, each keeping the centre
+    row or column (3x3: index 4 the centre)."""
+    from hndr_neural.train import shiftable_window_masks
+
+    m = shiftable_window_masks(3)
+    want = torch.tensor([[1, 1, 1, 1, 1, 1, 1, 1, 1],
+                         [1, 1, 0, 1, 1, 0, 1, 1, 0],
+                         [0, 1, 1, 0, 1, 1, 0, 1, 1],
+                         [1, 1, 1, 1, 1, 1, 0, 0, 0],
+                         [0, 0, 0, 1, 1, 1, 1, 1, 1]], dtype=torch.float64)
+    torch.testing.assert_close(m, want, rtol=0, atol=0)
+    assert bool((shiftable_window_masks(11)[:, 60] == 1).all())   # the centre, always
+
+
+def test_shiftable_window_weights_pick_the_cheapest_window():
+    """The chosen window is the one whose renormalised weighted cost is lowest; its
+    weights are the input weights masked and renormalised, per sample."""
+    from hndr_neural.train import shiftable_window_masks, shiftable_window_weights
+
+    a = torch.zeros((3, 9, 3), dtype=torch.float64)
+    b = torch.zeros((3, 9, 3), dtype=torch.float64)
+    b[0, [2, 5, 8]] = 10.0     # right column differs: the left half is exact
+    b[1, [0, 1, 2]] = 10.0     # top row differs: the lower half is exact
+    b[2] = 1.0                 # uniform difference: every window costs the same
+    g = torch.tensor([1, 2, 1, 2, 4, 2, 1, 2, 1], dtype=torch.float64) / 16
+    w = shiftable_window_weights(a, b, g, shiftable_window_masks(3))
+    m = shiftable_window_masks(3)
+    for i, k in ((0, 1), (1, 4), (2, 0)):   # ties: argmin takes the first, the whole patch
+        want = g * m[k] / (g * m[k]).sum()
+        torch.testing.assert_close(w[i], want, rtol=1e-12, atol=0)
+    torch.testing.assert_close(w.sum(-1), torch.ones(3, dtype=torch.float64))
+    # per-sample input weights are masked row by row
+    g2 = torch.stack([g, torch.full((9,), 1 / 9, dtype=torch.float64), g])
+    w2 = shiftable_window_weights(a, b, g2, m)
+    torch.testing.assert_close(w2[1], m[4] / 6, rtol=1e-12, atol=0)
+
+
+def test_shiftable_window_weights_match_a_window_by_window_loop():
+    """Random patches and per-patch weights: the same choice and weights as the cost
+    of each window computed on its own."""
+    from hndr_neural.train import shiftable_window_masks, shiftable_window_weights
+
+    gen = torch.Generator().manual_seed(3)
+    a = torch.rand((200, 25, 3), generator=gen, dtype=torch.float64) * 255
+    b = torch.rand((200, 25, 3), generator=gen, dtype=torch.float64) * 255
+    w0 = torch.rand((200, 25), generator=gen, dtype=torch.float64)
+    w0 = w0 / w0.sum(-1, keepdim=True)
+    masks = shiftable_window_masks(5)
+    got = shiftable_window_weights(a, b, w0, masks)
+    e = ((a - b) ** 2).sum(-1)
+    for i in range(200):
+        cands = [w0[i] * mk / (w0[i] * mk).sum() for mk in masks]
+        costs = torch.stack([(c * e[i]).sum() for c in cands])
+        torch.testing.assert_close(got[i], cands[int(costs.argmin())], rtol=1e-12, atol=0)
+
+
+def test_shiftable_windows_match_a_background_pixel_where_colour_cannot_tell():
+    """Foreground fattening on the background pixel right at the edge, whose colours
+    overlap the foreground's (adaptive support stays fattened there): the half
+    window on the background's side matches at its own disparity."""
+    from hndr_neural.geometry import patch_weight_tensor
+    from hndr_neural.train import (adaptive_support_weights, shiftable_window_masks,
+                                   shiftable_window_weights, weighted_patch_ssd)
+
+    rng = np.random.default_rng(5)
+    H, W, d_fg, d_bg, edge = 40, 80, -6, 2, 40
+    fg = rng.uniform(0, 255, (H, W + 20, 3))
+    bg = 128 + rng.uniform(-40, 40, (H, W + 20, 3))  # weaker, overlapping colours
+    cols = np.arange(W)
+    ref = np.where((cols < edge)[None, :, None], fg[:, 10:10 + W], bg[:, 10:10 + W])
+    qry = np.where((cols < edge + d_fg)[None, :, None], fg[:, 10 - d_fg:10 - d_fg + W],
+                   bg[:, 10 - d_bg:10 - d_bg + W])
+    K, r = 11, 5
+    y, x = 20, edge                                  # the first background column
+
+    def patch(img, xc):
+        return torch.as_tensor(img[y - r:y + r + 1, xc - r:xc + r + 1].reshape(1, K * K, 3))
+
+    g = patch_weight_tensor(K, dtype=torch.float64)
+    p_ref = patch(ref, x)
+    masks = shiftable_window_masks(K)
+    shifts = list(range(-8, 9))
+
+    def best(weights_of):
+        costs = []
+        for s in shifts:
+            p_q = patch(qry, x + s)
+            costs.append(float(weighted_patch_ssd(p_q, p_ref, weights_of(p_q))))
+        return shifts[int(np.argmin(costs))]
+
+    assert best(lambda p_q: g) == d_fg                                    # fattened
+    assert best(lambda p_q: adaptive_support_weights(p_ref, g)) == d_fg   # still
+    assert best(lambda p_q: shiftable_window_weights(p_q, p_ref, g, masks)) == d_bg

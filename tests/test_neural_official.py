@@ -63,6 +63,8 @@ def test_official_preset_is_the_codes_elements_and_paper_the_texts():
     assert q.model == p.model and q.confidence == p.confidence
     # the patch loss: fixed weights in the paper's text and the code, adaptive in quick
     assert o.train.support == p.train.support == "fixed" and q.train.support == "adaptive"
+    # centred patches in the paper and the code, shiftable windows in quick
+    assert o.train.windows == p.train.windows == "centred" and q.train.windows == "shiftable"
 
 
 def test_positional_encoding_with_and_without_pi():
@@ -331,3 +333,28 @@ def test_one_window_serves_the_image_patch_and_the_confidence_patch():
         gaussian_patch_mean(conf, (16, 20), u, v, g1, window=win)
     with pytest.raises(ValueError, match="window"):
         sample_patches_zero_padded(img, (20, 16), u, v, 3, window=win)
+
+
+def test_windows_ablation_and_config():
+    """``--ablate windows``: the MLP's ``train.windows`` and the explicit sweep's
+    minimum filter, each under its own key; a bad value is a one-line error."""
+    from compare.ablations import ABLATIONS, parse_ablations, variant_job
+    from compare.harness import Job
+    from hndr_classic.errors import ConfigError
+    from hndr_classic.explicit.config import load_config as classic_config
+    from hndr_neural.config import load_config as neural_config
+
+    assert parse_ablations(["windows"]) == ["windows"]
+    abl = ABLATIONS["windows"]
+    want = {"classic": {"centred": {"search_shift_px": 1}, "shiftable": {"search_shift_px": 3}},
+            "neural": {"centred": {"windows": "centred"}, "shiftable": {"windows": "shiftable"}}}
+    for method, per in want.items():
+        base = Job(bundle="b.npz", bundle_key="b", method=method, target="m:f")
+        got = {x.label: dict(variant_job(base, abl, x, 8).overrides) for x in abl.variants}
+        assert got == per
+    assert neural_config("quick", None, {"windows": "centred"}).train.windows == "centred"
+    assert classic_config(overrides={"search_shift_px": 1}).search_shift_px == 1
+    # the explicit default is the shiftable variant
+    assert classic_config().search_shift_px == 3
+    with pytest.raises(ConfigError, match="train.windows"):
+        neural_config("quick", None, {"windows": "sliding"})

@@ -108,13 +108,15 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
     z0 = z_avg(b)
     pe0 = photometric_error(b, z0).mae
     assert photometric_error(b, b.gt_depth).mae < 0.85 * pe0   # the bundle has signal
-    # the paper's LiDAR weight and plain MSE: the test is about the photometric
-    # training itself. (quick's measured weight pins this bundle's depth to its phone
-    # depth from epoch 3 on, on purpose; its Cauchy loss, which discounts the samples
-    # with the largest residuals, reaches PE 2.024 in these 6 epochs, above the 0.95 x
-    # Z_avg = 1.993 asked here.)
+    # the paper's LiDAR weight, plain MSE and centred patches: the test is about the
+    # photometric training itself. (quick's measured weight pins this bundle's depth to
+    # its phone depth from epoch 3 on, on purpose; its Cauchy loss, which discounts the
+    # samples with the largest residuals, reaches PE 2.024 in these 6 epochs, above the
+    # 0.95 x Z_avg = 1.993 asked here; its shiftable windows start slower on this
+    # bundle, PE 2.261 after 6 epochs, and end lower, 1.743 against 1.802 after 20.)
     res = refine_neural(b, RefineRequest(preset="quick", progress=False, overrides={
-        **FAST, "epochs": 6, "lidar_weight": "alpha", "robust": "none"}))
+        **FAST, "epochs": 6, "lidar_weight": "alpha", "robust": "none",
+        "windows": "centred"}))
     assert res.method == "neural" and res.depth.shape == b.image_shape
     pe1 = photometric_error(b, res.depth).mae
     assert pe1 < 0.95 * pe0
@@ -123,15 +125,15 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
 
 def test_mlp_lowers_ground_truth_error_below_z_avg(parallax_bundle):
     """Exact poses, fixed seed, short schedule: the refined depth is closer to the
-    ground truth than Z_avg (measured 7.09 mm vs 8.00 mm mean absolute error; a
-    model that learns nothing gives the Z_avg error, ratio 1)."""
+    ground truth than Z_avg (measured 3.94 mm vs 8.00 mm mean absolute error, 5.83 mm
+    with centred windows; a model that learns nothing gives the Z_avg error, ratio 1)."""
     b = parallax_bundle
     z0 = z_avg(b)
     e0 = float(np.abs(z0 - b.gt_depth).mean())
     res = refine_neural(b, RefineRequest(preset="quick", seed=0, progress=False,
                                          overrides={**FAST, "epochs": 20}))
     e1 = float(np.abs(res.depth - b.gt_depth).mean())
-    assert e1 < 0.92 * e0, (e1, e0)
+    assert e1 < 0.7 * e0, (e1, e0)   # measured 0.49 (centred windows: 0.73)
 
 
 def test_resume_matches_uninterrupted_run(small_bundle, tmp_path):

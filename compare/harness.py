@@ -466,7 +466,19 @@ def describe_bundle(path) -> dict:
             "image_shape": list(b.image_shape),
             "has_gt": b.gt_depth is not None,
             "max_baseline_mm": float(b.baselines_m().max() * 1000.0),
+            # the default GT range gives way to the bundle's own where it keeps under
+            # half of its true depths (None: the default holds, or no ground truth)
+            "gt_range_m": _own_gt_range(b.gt_depth),
         }
+
+
+def _own_gt_range(gt_depth) -> list[float] | None:
+    from hndr_classic.metrics import resolve_gt_range
+
+    if gt_depth is None:
+        return None
+    lo, hi, own = resolve_gt_range(gt_depth)
+    return [lo, hi] if own else None
 
 
 def _describe_child(paths: list[str], conn) -> None:
@@ -547,6 +559,7 @@ class Harness:
 
         # the report's maps and region tables count the pixels the records' metrics do
         self.results["gt_range_m"] = list(evaluation_range(options.gt_range_m))
+        self.results["gt_range_explicit"] = options.gt_range_m is not None
 
     def save(self) -> None:
         write_json(self.out_dir / "results.json", self.results)
@@ -667,17 +680,24 @@ class Harness:
         rec = self.results["runs"].get(run_id)
         if rec is None or rec.get("status") != OK or "gt_mae_mm" not in rec:
             return False
-        want = evaluation_range(self.options.gt_range_m)
+        bundle_info = self.results["bundles"].get(rec.get("bundle"))
+        if bundle_info is None:
+            return False
+        if self.options.gt_range_m is not None:
+            want = evaluation_range(self.options.gt_range_m)
+        else:   # the default, or the bundle's own where the default keeps under half
+            own = bundle_info.get("gt_range_m")
+            want = evaluation_range(tuple(own) if own else None)
         had = ((rec["gt_min_depth_m"], rec["gt_max_depth_m"]) if "gt_min_depth_m" in rec
                else evaluation_range(None))   # records written before the range was kept
-        bundle_info = self.results["bundles"].get(rec.get("bundle"))
-        if tuple(map(float, had)) == want or bundle_info is None:
+        if tuple(map(float, had)) == want:
             return False
         depth_path = self.out_dir / rec["depth_path"]
         depth = load_depth_file(depth_path)
         depth_std = load_depth_std(depth_path, depth.shape)
         with load_bundle(bundle_info["path"], warn=False) as bundle:
-            rec.update(gt_depth_metrics(bundle, depth, depth_std=depth_std, gt_range_m=want))
+            rec.update(gt_depth_metrics(bundle, depth, depth_std=depth_std,
+                                        gt_range_m=self.options.gt_range_m))
         rec["rescored_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         return True
 

@@ -583,7 +583,7 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     from hndr_classic.metrics import GT_BORDER_PX, evaluation_mask
 
     if gt is not None:
-        valid = evaluation_mask(gt, *gt_range_m(results))
+        valid = evaluation_mask(gt, *gt_range_m(results, bundle))
     else:
         valid = np.zeros(image.shape[:2], bool)
         valid[GT_BORDER_PX:-GT_BORDER_PX, GT_BORDER_PX:-GT_BORDER_PX] = True
@@ -624,7 +624,7 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
     if gt is not None:
         for m, sig in sigmas.items():
             p_, f_ = uncertainty_section(figs_dir, bundle, depths[m], sig, gt, m,
-                                         gt_range_m(results))
+                                         gt_range_m(results, bundle))
             parts.extend(p_)
             figs.extend(f_)
     # Where they disagree.
@@ -685,7 +685,7 @@ def _bundle_regions(results: dict, bundle: str, cache: dict):
         if gt is None:
             cache[bundle] = None
         else:
-            valid = evaluation_mask(gt, *gt_range_m(results))
+            valid = evaluation_mask(gt, *gt_range_m(results, bundle))
             tex, near = texture_mask(image), depth_edge_mask(gt)
             cache[bundle] = (gt, {"textured": tex & valid, "textureless": ~tex & valid,
                                   "near edges": near & valid})

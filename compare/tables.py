@@ -225,18 +225,31 @@ def ablation_table(results: dict, name: str) -> list[str]:
     return lines
 
 
-def gt_range_m(results: dict) -> tuple[float, float]:
-    """The true depths (m) a comparison's GT metrics count (``results["gt_range_m"]``,
-    absent in results written before it existed: the default)."""
+def gt_range_m(results: dict, bundle: str | None = None) -> tuple[float, float]:
+    """The true depths (m) a comparison's GT metrics count: ``results["gt_range_m"]``
+    (absent in results written before it existed: the default), or, for ``bundle``
+    when no range was asked for, the range the default resolved to for that bundle
+    (its own where the default kept under half of its true depths,
+    :func:`hndr_classic.metrics.resolve_gt_range`)."""
     from hndr_classic.metrics import evaluation_range
 
+    if bundle is not None and not results.get("gt_range_explicit", False):
+        own = results.get("bundles", {}).get(bundle, {}).get("gt_range_m")
+        if own:
+            return evaluation_range(tuple(own))
     rng = results.get("gt_range_m")
     return evaluation_range(tuple(rng) if rng else None)
 
 
 def _gt_range_text(results: dict) -> str:
     lo, hi = gt_range_m(results)
-    return f"true depth {lo:g}-{hi:g} m"
+    text = f"true depth {lo:g}-{hi:g} m"
+    own = [] if results.get("gt_range_explicit", False) else sorted(
+        (k, info["gt_range_m"]) for k, info in results.get("bundles", {}).items()
+        if info.get("gt_range_m"))
+    if own:   # the default kept under half of these bundles' true depths
+        text += "; " + ", ".join(f"{k}: its own {a:.3f}-{b:.3f} m" for k, (a, b) in own)
+    return text
 
 
 def render_table_md(results: dict) -> str:

@@ -107,6 +107,55 @@ def gt_range_share(
     return float(evaluation_mask(gt, min_depth, max_depth, border)[valid].sum() / n)
 
 
+#: Below this share of the valid true depths, the default range gives way to the
+#: bundle's own (:func:`resolve_gt_range`).
+GT_RANGE_MIN_SHARE = 0.5
+
+
+def resolve_gt_range(gt_depth: np.ndarray, gt_range_m: tuple[float, float] | None = None,
+                     border: int = GT_BORDER_PX) -> tuple[float, float, bool]:
+    """The true depths the ground-truth metrics of one bundle count.
+
+    A range given is used as it is. Without one the default (``GT_MIN_DEPTH_M`` to
+    ``GT_MAX_DEPTH_M``, the paper's tabletop range) is used, unless it keeps under
+    ``GT_RANGE_MIN_SHARE`` of the bundle's valid true depths (a room, a facade, a
+    scene beyond 0.65 m): then the bundle's own range, its smallest to its largest
+    valid true depth, so that the metrics describe the scene instead of a sliver of
+    it (or no pixel at all).
+
+    Parameters
+    ----------
+    gt_depth : (H, W) array
+        Truth, metres; non-finite or non-positive pixels are not valid.
+    gt_range_m : (min, max), optional
+        Metres.
+    border : int
+        Pixels excluded at each image edge.
+
+    Returns
+    -------
+    lo, hi : float
+    own : bool
+        Whether the bundle's own range replaced the default.
+    """
+    if gt_range_m is not None:
+        lo, hi = evaluation_range(gt_range_m)
+        return lo, hi, False
+    lo, hi = evaluation_range(None)
+    if gt_range_share(gt_depth, lo, hi, border) >= GT_RANGE_MIN_SHARE:
+        return lo, hi, False
+    gt = np.asarray(gt_depth, np.float64)
+    valid = evaluation_mask(gt, 0.0, np.inf, border)
+    with np.errstate(invalid="ignore"):
+        valid &= gt > 0
+    if not valid.any():
+        return lo, hi, False
+    own_lo, own_hi = float(gt[valid].min()), float(gt[valid].max())
+    if not own_hi > own_lo:   # a constant depth: a range around it
+        own_lo, own_hi = own_lo * 0.999, own_hi * 1.001
+    return own_lo, own_hi, True
+
+
 def depth_metrics(
     depth: np.ndarray,
     gt_depth: np.ndarray,
@@ -151,7 +200,8 @@ def depth_metrics(
     n = int(mask.sum())
     if n == 0:
         raise HndrError("gt_depth: no valid pixel in the evaluation mask (by default the "
-                        f"true depths {GT_MIN_DEPTH_M}-{GT_MAX_DEPTH_M} m; set another range)")
+                        f"true depths {GT_MIN_DEPTH_M}-{GT_MAX_DEPTH_M} m, or the bundle's own "
+                        "range where that keeps under half; set another with --gt-range)")
     with np.errstate(invalid="ignore"):
         covered = np.isfinite(depth) & (depth > 0)
     if fill is None:

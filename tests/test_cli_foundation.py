@@ -308,6 +308,39 @@ def test_inspect_pose_only_bundle(capsys, tmp_path, scale):
     assert info["max_baseline_mm"] == pytest.approx(4.0, abs=1e-3)
 
 
+def test_evaluate_counts_a_far_scene_on_its_own_range(capsys, tmp_path):
+    """A scene beyond the default 0.15-0.65 m (here every depth x4) is scored on its
+    own range with a warning saying so, by ``hndr evaluate`` too, instead of failing
+    with no pixel to count."""
+    import warnings
+
+    from compare.commands.bundle_tools import GtRangeWarning, gt_depth_metrics
+    from hndr_classic.bundle import load_bundle
+
+    members = tiny_members(num_frames=3, H=48, W=40, h=12, w=10)
+    members["gt_depth"] = np.linspace(1.0, 2.5, 48 * 40).reshape(48, 40).astype(np.float32)
+    p = save_members(tmp_path / "far.npz", members)
+    b = load_bundle(p, warn=False)
+    with pytest.warns(GtRangeWarning, match="own range"):
+        m = gt_depth_metrics(b, b.gt_depth * 1.01)
+    inner = members["gt_depth"][16:-16, 16:-16]
+    assert m["gt_min_depth_m"] == pytest.approx(inner.min())
+    assert m["gt_max_depth_m"] == pytest.approx(inner.max())
+    assert m["gt_range_share"] == 1.0 and m["gt_pixels"] == inner.size
+    assert m["gt_bias_mm"] == pytest.approx(10.0 * inner.mean(), rel=1e-4)
+    with warnings.catch_warnings():   # a range asked for is used as given
+        warnings.simplefilter("error")
+        asked = gt_depth_metrics(b, b.gt_depth.copy(), gt_range_m=(1.0, 3.0))
+    assert asked["gt_min_depth_m"] == 1.0 and asked["gt_mae_mm"] == pytest.approx(0.0, abs=1e-6)
+    d = tmp_path / "d.npz"
+    np.savez(d, depth=b.gt_depth.astype(np.float32))
+    with pytest.warns(GtRangeWarning, match="own range"):
+        rc, out, _ = run_main(capsys, "evaluate", p, d, "--json")
+    got = json.loads(out)
+    assert rc == 0 and got["gt_mae_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert got["gt_min_depth_m"] == pytest.approx(inner.min())
+
+
 def test_evaluate_warns_when_the_gt_range_keeps_little(capsys, scene_bundle, tmp_path):
     """A range that leaves out most true depths still scores, with a warning naming it."""
     import warnings

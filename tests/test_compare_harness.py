@@ -271,3 +271,48 @@ def test_cli_compare_gt_range_checked(bundle, tmp_path, capsys):
     assert cli_main(["compare", str(bundle), "--methods", "zavg", "--out", str(tmp_path),
                      "--quiet", "--no-report", "--gt-range", "0.6", "0.2"]) == 2
     assert "gt range" in capsys.readouterr().err
+
+
+def test_far_bundle_scored_on_its_own_range(bundle, tmp_path):
+    """A bundle beyond the default 0.15-0.65 m (its true depths x4) is scored on its
+    own range, recorded with the bundle, named in the table and used by the report's
+    masks; a range asked for applies to every bundle as given."""
+    import warnings
+
+    from compare.commands.bundle_tools import GtRangeWarning
+    from compare.tables import gt_range_m
+
+    import io
+    import zipfile
+
+    far = tmp_path / "far.npz"   # the same members, gt_depth x 4 (info_* stay as stored)
+    with zipfile.ZipFile(bundle) as src, zipfile.ZipFile(far, "w") as dst:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "gt_depth.npy":
+                gt = np.load(io.BytesIO(data)).astype(np.float64) * 4.0
+                buf = io.BytesIO()
+                np.save(buf, gt.astype(np.float32))
+                data = buf.getvalue()
+            dst.writestr(name, data)
+    inner = gt[16:-16, 16:-16]
+    opts = CompareOptions(methods=["zavg"], progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GtRangeWarning)
+        res = run_compare([bundle, far], tmp_path / "c", opts, report=False)
+    own = res["bundles"]["far"]["gt_range_m"]
+    assert own == pytest.approx([inner.min(), inner.max()])
+    assert res["bundles"]["tiny"]["gt_range_m"] is None   # the default holds there
+    rec = main_record(res, "far", "zavg")
+    assert (rec["gt_min_depth_m"], rec["gt_max_depth_m"]) == pytest.approx(tuple(own))
+    assert rec["gt_range_share"] == 1.0 and rec["gt_pixels"] == inner.size
+    assert (main_record(res, "tiny", "zavg")["gt_min_depth_m"]) == 0.15
+    assert gt_range_m(res, "far") == pytest.approx(tuple(own))
+    assert gt_range_m(res, "tiny") == (0.15, 0.65)
+    assert "far: its own" in (tmp_path / "c" / "table.md").read_text()
+    opts.gt_range_m = (0.1, 3.0)
+    res2 = run_compare([bundle, far], tmp_path / "c", opts, report=False)
+    rec2 = main_record(res2, "far", "zavg")
+    assert (rec2["gt_min_depth_m"], rec2["gt_max_depth_m"]) == (0.1, 3.0)
+    assert gt_range_m(res2, "far") == (0.1, 3.0)
+    assert "its own" not in (tmp_path / "c" / "table.md").read_text()

@@ -106,6 +106,33 @@ def test_gt_range_share_counts_valid_pixels_outside_the_border():
     assert gt_range_share(np.full((40, 40), np.nan)) == 0.0
 
 
+def test_resolve_gt_range_falls_back_to_the_bundles_own_range():
+    """The default range holds while it keeps at least half of the valid true depths;
+    below that the bundle's own smallest-to-largest true depth; a given range is
+    used as given."""
+    from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, resolve_gt_range
+
+    default = (GT_MIN_DEPTH_M, GT_MAX_DEPTH_M)
+    gt = np.full((40, 40), 0.3)
+    gt[:, 24:] = 1.5                      # 8 of the 8x8 inner columns: none counted
+    assert resolve_gt_range(gt) == (*default, False)        # the inside is all 0.3 m
+    far = np.linspace(1.2, 3.6, 40 * 40).reshape(40, 40)    # a room: beyond 0.65 m
+    far[20, 20] = np.nan                                    # not valid: ignored
+    lo, hi, own = resolve_gt_range(far)
+    inner = far[16:24, 16:24]
+    assert own and lo == pytest.approx(np.nanmin(inner)) and hi == pytest.approx(np.nanmax(inner))
+    assert resolve_gt_range(far, (1.0, 2.0)) == (1.0, 2.0, False)
+    # a half-and-half scene keeps the default (exactly half is enough)
+    half = np.full((40, 40), 0.4)
+    half[:, 20:] = 2.0
+    assert resolve_gt_range(half) == (*default, False)
+    # a constant far depth: a small range around it, which keeps every pixel
+    lo, hi, own = resolve_gt_range(np.full((40, 40), 2.0))
+    assert own and lo < 2.0 < hi and hi - lo < 0.01
+    # nothing valid: the default (depth_metrics then says there is no pixel)
+    assert resolve_gt_range(np.full((40, 40), np.nan)) == (*default, False)
+
+
 def test_evaluation_range_default_and_checks():
     from hndr_classic.metrics import GT_MAX_DEPTH_M, GT_MIN_DEPTH_M, evaluation_range
 

@@ -13,6 +13,7 @@ from hndr_classic.bundle import load_bundle
 from hndr_classic.errors import HndrError
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
+from hndr_classic.metrics import GT_RANGE_MIN_SHARE as _METRICS_MIN_SHARE
 from hndr_classic.metrics import depth_metrics, uncertainty_metrics
 from hndr_classic.photometric import photometric_error, resize_depth
 from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
@@ -68,9 +69,10 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
-#: Below this share of the valid ground-truth pixels inside the evaluation range, the
-#: GT metrics describe a sliver of the scene: warn (``hndr evaluate --gt-range``).
-GT_RANGE_MIN_SHARE = 0.5
+#: Below this share of the valid ground-truth pixels inside an explicit evaluation
+#: range, the GT metrics describe a sliver of the scene: warn; the default range gives
+#: way to the bundle's own there (:func:`hndr_classic.metrics.resolve_gt_range`).
+GT_RANGE_MIN_SHARE = _METRICS_MIN_SHARE
 
 
 class GtRangeWarning(UserWarning):
@@ -92,8 +94,10 @@ def gt_depth_metrics(bundle, depth: np.ndarray, depth_std: np.ndarray | None = N
     depth_std : (h, w) array, optional
         Metres, same shape as ``depth``: adds the uncertainty metrics.
     gt_range_m : (min, max), optional
-        True depths counted (default 0.15-0.65 m). A :class:`GtRangeWarning` says so
-        when it keeps under half of the valid ground-truth pixels.
+        True depths counted. Default 0.15-0.65 m, or the bundle's own range where
+        that keeps under half of its valid true depths
+        (:func:`~hndr_classic.metrics.resolve_gt_range`); a :class:`GtRangeWarning`
+        says so, and also when a range given keeps under half.
     fill : (H, W) array, optional
         The bundle's ``Z_avg`` at image size if the caller has it (computed here
         only when ``depth`` has undefined pixels and it is not given).
@@ -108,15 +112,23 @@ def gt_depth_metrics(bundle, depth: np.ndarray, depth_std: np.ndarray | None = N
     import warnings
 
     from hndr_classic.lidar import z_avg
-    from hndr_classic.metrics import evaluation_mask, evaluation_range, gt_range_share
+    from hndr_classic.metrics import (evaluation_mask, evaluation_range, gt_range_share,
+                                      resolve_gt_range)
 
-    lo, hi = evaluation_range(gt_range_m)
+    evaluation_range(gt_range_m)   # a bad range is an error even without ground truth
     if bundle.gt_depth is None:
         return {}
     if depth_std is not None and depth_std.shape != depth.shape:
         raise HndrError(f"depth_std: shape {depth_std.shape} != depth shape {depth.shape}")
+    lo, hi, own = resolve_gt_range(bundle.gt_depth, gt_range_m)
     share = gt_range_share(bundle.gt_depth, lo, hi)
-    if share < GT_RANGE_MIN_SHARE:
+    if own:
+        d_lo, d_hi = evaluation_range(None)
+        warnings.warn(f"gt range: the default {d_lo:g}-{d_hi:g} m keeps "
+                      f"{100 * gt_range_share(bundle.gt_depth, d_lo, d_hi):.0f} % of the valid "
+                      f"true depths; counting the bundle's own range {lo:.3f}-{hi:.3f} m "
+                      "(set --gt-range to choose)", GtRangeWarning, stacklevel=2)
+    elif share < GT_RANGE_MIN_SHARE:
         warnings.warn(f"gt range: {lo:g}-{hi:g} m keeps {100 * share:.0f} % of the valid true "
                       "depths; the GT metrics describe that part only (set --gt-range)",
                       GtRangeWarning, stacklevel=2)

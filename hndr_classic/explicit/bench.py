@@ -94,18 +94,21 @@ def _textureless_mask(img_grey: np.ndarray) -> np.ndarray:
 def evaluate(bundle_path, out_path, frames="all",
              gt_range_m: tuple[float, float] | None = None) -> dict:
     """GT and PE metrics of Z_avg, classic and the true depth; pose errors. The GT
-    metrics count the true depths in ``gt_range_m`` (default 0.15-0.65 m)."""
+    metrics count the true depths in ``gt_range_m`` (default 0.15-0.65 m, or the
+    bundle's own range where that keeps under half of its true depths)."""
     from compare.commands.bundle_tools import evaluate_poses
     from hndr_classic.result import load_result_poses
 
     from hndr_classic.bundle import load_bundle
     from hndr_classic.explicit.api import grey
-    from hndr_classic.metrics import depth_metrics, evaluation_mask, evaluation_range
+    from hndr_classic.metrics import (depth_metrics, evaluation_mask, evaluation_range,
+                                      resolve_gt_range)
     from hndr_classic.photometric import photometric_error
     from hndr_classic.result import load_depth_file
 
     b = load_bundle(bundle_path)
-    lo, hi = evaluation_range(gt_range_m)
+    lo, hi = (resolve_gt_range(b.gt_depth, gt_range_m)[:2] if b.gt_depth is not None
+              else evaluation_range(gt_range_m))
     fr = None if frames == "all" else list(range(int(frames)))
     d_c = load_depth_file(out_path)
     d_z = np.load(str(out_path) + ".zavg.npy")
@@ -179,7 +182,8 @@ def main(argv=None) -> int:
     from hndr_classic.metrics import evaluation_range
 
     try:
-        gt_range = evaluation_range(args.gt_range)
+        evaluation_range(args.gt_range)   # checked before any solve
+        gt_range = tuple(args.gt_range) if args.gt_range is not None else None
     except ValueError as exc:
         raise SystemExit(f"--gt-range: {exc}") from None
 

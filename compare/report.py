@@ -267,6 +267,32 @@ def fig_regions(path, image, textured, near_edge, edge_source) -> Path:
     return _save(fig, path)
 
 
+def fig_edge_profile(path, profiles: dict) -> Path | None:
+    """Mean signed error against the distance from the true depth edges, background
+    side to the left, foreground side to the right, one line per method
+    (:func:`hndr_classic.metrics.edge_side_profile`); ``None`` without edges."""
+    if not profiles or not any(sum(p["background_pixels"]) + sum(p["foreground_pixels"])
+                               for p in profiles.values()):
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
+    for i, (m, p) in enumerate(profiles.items()):
+        e = np.asarray(p["bins_px"], np.float64)
+        c = 0.5 * (e[:-1] + e[1:])
+        x = np.concatenate([-c[::-1], c])
+        y = np.concatenate([np.asarray(p["background_mm"], float)[::-1],
+                            np.asarray(p["foreground_mm"], float)])
+        ax.plot(x, y, "o-", ms=3, lw=1.4, color=_colour(m, i), label=_label(m))
+    ax.axhline(0, color="k", lw=0.6)
+    ax.axvline(0, color="k", lw=0.6, ls=":")
+    ax.set_xlabel("distance from the true depth edge [px] (background side < 0 < foreground side)")
+    ax.set_ylabel("mean z - z_gt [mm]")
+    ax.set_title("error across depth edges")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
 def fig_histograms(path, errors: dict, xlabel: str, title: str) -> Path:
     """Histograms of signed errors (mm), one outline per method, shared bins."""
     plt = _plt()
@@ -613,6 +639,17 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
             "error against ground truth",
             caption="Histograms of the signed depth error over the pixels of the "
                     "ground-truth metrics; values beyond the axis are counted in the end bins.")
+        from hndr_classic.metrics import edge_side_profile
+
+        profiles = {m: edge_side_profile(d, gt, valid) for m, d in depths.items()}
+        if any(sum(p["background_pixels"]) for p in profiles.values()):
+            parts.append("<h3>Across depth edges</h3>")
+        add("edge_profile", fig_edge_profile, profiles,
+            caption="Mean signed error by distance from the true depth edges (jumps of "
+                    "over 5 % between neighbours), each side separately. A window that "
+                    "reaches across an edge pulls background pixels to the foreground "
+                    "(negative on the left, \"foreground fattening\"); the blurred phone "
+                    "depth errs on both sides alike.")
     elif "zavg" in depths and len(depths) > 1:
         errs = {m: ((d - depths["zavg"]) * 1000)[valid] for m, d in depths.items()
                 if m != "zavg"}

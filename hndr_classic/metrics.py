@@ -292,6 +292,80 @@ def near_depth_edge(gt_depth: np.ndarray, radius: int | None = None,
     return ndimage.distance_transform_edt(~jump) <= radius
 
 
+#: Distance bins (pixels) of :func:`edge_side_profile`: the pixel on the edge, its
+#: neighbour, then wider bands out to where the phone depth's blur ends.
+EDGE_PROFILE_BINS_PX = (0.0, 0.5, 1.5, 2.5, 4.0, 7.0, 12.0)
+
+
+def edge_side_profile(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray | None = None,
+                      rel_jump: float = 0.05, bins_px=EDGE_PROFILE_BINS_PX) -> dict:
+    """Mean signed error by distance from the true depth edges, on each side of them.
+
+    Window-based matching at a depth edge errs to one side: a background pixel beside
+    a foreground takes the foreground's depth ("foreground fattening", negative
+    error), and the blurred phone depth errs both ways alike. The profile separates
+    the two sides: a pixel is on the *background* side when its true depth is nearer
+    the largest than the smallest true depth within the profile's reach
+    (``bins_px[-1]``), else on the foreground side; its distance is the Euclidean
+    distance to the nearest pixel of a jump (:func:`depth_jumps`, so the pixels on
+    both sides of a jump are at distance 0).
+
+    Parameters
+    ----------
+    depth, gt_depth : (H, W) arrays
+        Estimate and truth, metres. Pixels where either is undefined are left out.
+    mask : (H, W) bool array, optional
+        Pixels to use (default :func:`evaluation_mask` of the truth).
+    rel_jump : float
+        Relative jump between 4-neighbours that marks an edge (5 %: object
+        silhouettes, not the slopes of a relief).
+    bins_px : sequence of float
+        Increasing bin edges of the distance, pixels.
+
+    Returns
+    -------
+    profile : dict
+        ``bins_px`` (the edges), ``background_mm`` and ``foreground_mm`` (mean signed
+        error per bin, NaN where a bin is empty), ``background_pixels`` and
+        ``foreground_pixels`` (counts per bin). All lists, JSON-ready.
+    """
+    from scipy import ndimage
+
+    d = np.asarray(depth, np.float64)
+    gt = np.asarray(gt_depth, np.float64)
+    if d.shape != gt.shape:
+        raise HndrError(f"depth: shape {d.shape} != gt_depth shape {gt.shape}")
+    edges = np.asarray(bins_px, np.float64)
+    if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"bins_px: need increasing bin edges, got {list(bins_px)}")
+    m = evaluation_mask(gt) if mask is None else np.asarray(mask, bool)
+    with np.errstate(invalid="ignore"):
+        m = m & np.isfinite(gt) & (gt > 0) & np.isfinite(d) & (d > 0)
+    jumps = depth_jumps(np.where(np.isfinite(gt), gt, 0.0), rel_jump)
+    nb = edges.size - 1
+    out: dict = {"bins_px": edges.tolist(), "background_mm": [float("nan")] * nb,
+                 "foreground_mm": [float("nan")] * nb, "background_pixels": [0] * nb,
+                 "foreground_pixels": [0] * nb}
+    if not jumps.any():
+        return out
+    dist = ndimage.distance_transform_edt(~jumps)
+    size = 2 * int(np.ceil(edges[-1])) + 1
+    g = np.where(np.isfinite(gt), gt, np.nan)
+    lo = ndimage.minimum_filter(np.nan_to_num(g, nan=np.inf), size=size, mode="nearest")
+    hi = ndimage.maximum_filter(np.nan_to_num(g, nan=-np.inf), size=size, mode="nearest")
+    background = (gt - lo) > (hi - gt)
+    err_mm = (d - gt) * 1000.0
+    k = np.digitize(dist, edges) - 1          # bin index; outside the reach: -1 or nb
+    for side, sel in (("background", background), ("foreground", ~background)):
+        for b in range(nb):
+            pick = m & sel & (k == b)
+            n = int(pick.sum())
+            out[f"{side}_pixels"][b] = n
+            if n:
+                out[f"{side}_mm"][b] = float(err_mm[pick].mean())
+    return out
+
+
 def sparsification(abs_err: np.ndarray, order_key: np.ndarray,
                    steps: np.ndarray = SPARSIFICATION_STEPS) -> np.ndarray:
     """MAE of the pixels kept after removing the fraction ``steps`` with the largest key.

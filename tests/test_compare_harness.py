@@ -117,13 +117,14 @@ def test_report_references_every_figure(compared):
     html = (out / "report.html").read_text()
     refs = _referenced_images(html)
     expected = {f"figures/tiny_{n}.png" for n in
-                ("depth", "normals", "confidence", "differences", "histograms", "regions")}
+                ("depth", "normals", "confidence", "differences", "histograms",
+                 "edge_profile", "regions")}
     assert expected <= set(refs)
     for ref in refs:
         p = out / ref
         assert p.exists() and p.stat().st_size > 1000, ref
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "Where the methods disagree" in html
+    assert "Where the methods disagree" in html and "Across depth edges" in html
     assert "textureless" in html and "near edges" in html
     for m in ("classic", "neural"):
         if m not in wanted:

@@ -141,3 +141,35 @@ def test_evaluation_range_default_and_checks():
     for bad in ((0.7, 0.2), (-0.1, 1.0), (0.2, float("nan")), (0.2, float("inf")), (0.5, 0.5)):
         with pytest.raises(HndrError, match="gt range"):
             evaluation_range(bad)
+
+
+def test_edge_side_profile_on_a_hand_built_step():
+    """A vertical step (0.4 m left, 0.6 m right): an estimate that puts the first
+    two background columns at the foreground's depth (fattening) shows -200 mm in
+    the background's 0 and 1 px bins and nothing elsewhere; the foreground side is
+    exact; pixels beyond the reach are not counted."""
+    from hndr_classic.metrics import edge_side_profile
+
+    H, W, c = 60, 80, 40
+    gt = np.full((H, W), 0.4)
+    gt[:, c:] = 0.6                       # columns >= 40: background
+    est = gt.copy()
+    est[:, c:c + 2] = 0.4                 # columns 40, 41 take the foreground depth
+    mask = np.zeros((H, W), bool)
+    mask[10:-10, 10:-10] = True
+    p = edge_side_profile(est, gt, mask)
+    assert p["bins_px"] == [0.0, 0.5, 1.5, 2.5, 4.0, 7.0, 12.0]
+    rows = H - 20
+    # distance 0: columns 39 (foreground) and 40 (background) are the jump's pixels
+    assert p["background_pixels"][:3] == [rows, rows, rows]
+    assert p["foreground_pixels"][:3] == [rows, rows, rows]
+    np.testing.assert_allclose(p["background_mm"][:2], [-200.0, -200.0])
+    np.testing.assert_allclose(p["background_mm"][2:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(p["foreground_mm"], 0.0, atol=1e-9)
+    # bands: [2.5, 4) holds distances 3 (one column), [4, 7) 4, 5 and 6 (three)
+    assert p["background_pixels"][3:] == [rows, 3 * rows, 5 * rows]
+    # no edge at all: empty bins, NaN means
+    flat = edge_side_profile(gt * 0 + 0.5, gt * 0 + 0.5, mask)
+    assert sum(flat["background_pixels"]) == 0 and np.isnan(flat["background_mm"]).all()
+    with pytest.raises(ValueError, match="bins_px"):
+        edge_side_profile(est, gt, mask, bins_px=(0.0, 2.0, 1.0))

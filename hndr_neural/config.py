@@ -259,6 +259,15 @@ class TrainConfig:
         Fraction of the epochs trained with ``alpha`` before the measurement: the
         depth must have followed the photometry (and the scale gauge have read the
         path scale from it) for the phone depth's error to be measurable.
+    lidar_floor : str
+        The lower bound of the measured weight: ``"alpha"``, the paper's ``alpha``
+        everywhere; ``"blur_scaled"``, ``alpha sigma_L^2 / (sigma_L^2 + v_b(x))``,
+        the paper's weight read as the likelihood of a phone depth accurate to
+        ``sigma_L`` and scaled down, like the measured weight, where the phone
+        depth's blur variance ``v_b`` adds to its error (``alpha`` on smooth
+        surfaces, ~0 at a depth edge, whose phone depth is off by up to half the
+        step: there ``alpha`` times a 100 mm error squared is as large as a whole
+        patch's photometric cost, and held the depth at the blurred phone depth).
     """
 
     epochs: int = 200
@@ -300,6 +309,7 @@ class TrainConfig:
     gauge_pixels: int = 16384
     lidar_weight: str = "alpha"
     lidar_weight_start: float = 0.5
+    lidar_floor: str = "alpha"
 
 
 @dataclass
@@ -467,6 +477,7 @@ class NeuralConfig:
         _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
         _choice(t.lidar_weight, "train.lidar_weight", ("alpha", "measured"))
         _num(t.lidar_weight_start, "train.lidar_weight_start", 0.0, 1.0)
+        _choice(t.lidar_floor, "train.lidar_floor", ("alpha", "blur_scaled"))
         if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
             raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
                               "path's scale by it; it must be positive with pose_scale_gauge")
@@ -548,7 +559,10 @@ def quick_config() -> NeuralConfig:
     likelihood (``train.lidar_weight``): with the paper's ``alpha`` the MLP followed
     photometric noise where the images barely constrain the depth (millimetre
     relief at 480x360: 1.40 and 1.49 mm against Z_avg's 1.02 and 1.29; measured,
-    1.02 and 1.00). The patch loss is robust (``train.robust``, the explicit
+    1.02 and 1.00). At depth edges the weight's lower bound falls with the phone
+    depth's blur variance (``train.lidar_floor``): the paper's ``alpha`` had held
+    the depth at the blurred phone depth there (tabletop GT MAE 14-16 % lower
+    without it, docs/neural-solver.md). The patch loss is robust (``train.robust``, the explicit
     solver's Cauchy loss and scale): a sample occluded in its query frame no longer
     pulls a background pixel to the foreground (tabletop mean error 1.3-1.8 mm
     closer to 0 on four bundles, GT MAE -5 % to +6 % over ten). Its windows are
@@ -568,6 +582,7 @@ def quick_config() -> NeuralConfig:
     cfg.train.support = "adaptive"
     cfg.train.windows = "shiftable"
     cfg.train.lidar_weight = "measured"
+    cfg.train.lidar_floor = "blur_scaled"
     cfg.train.robust = "cauchy"
     return cfg
 

@@ -157,8 +157,9 @@ def phone_depth_sigma(z_model: np.ndarray, z_avg: np.ndarray) -> float | None:
     return None if var is None else float(np.sqrt(var))
 
 
-def alpha_map(lik: LidarLikelihood, blur_var: np.ndarray, alpha_floor: float) -> np.ndarray:
-    """Per-pixel LiDAR weight ``max(alpha, sigma_e^2 / (Q_eff n (sigma_L^2 + v_b)))``.
+def alpha_map(lik: LidarLikelihood, blur_var: np.ndarray, alpha_floor: float,
+              floor: str = "alpha") -> np.ndarray:
+    """Per-pixel LiDAR weight ``max(f(x), sigma_e^2 / (Q_eff n (sigma_L^2 + v_b)))``.
 
     Parameters
     ----------
@@ -167,6 +168,13 @@ def alpha_map(lik: LidarLikelihood, blur_var: np.ndarray, alpha_floor: float) ->
         ``v_b`` on the working grid (m^2).
     alpha_floor : float
         The configured ``train.alpha``.
+    floor : str
+        ``"alpha"``: ``f = alpha`` everywhere. ``"blur_scaled"``: ``f = alpha
+        sigma_L^2 / (sigma_L^2 + v_b)``, the paper's weight read as the likelihood of
+        a phone depth accurate to ``sigma_L`` and scaled like the measured weight
+        where the phone depth's own blur variance adds to its error (``alpha`` on
+        smooth surfaces, ~0 at a depth edge, whose phone depth is off by up to half
+        the step).
 
     Returns
     -------
@@ -174,7 +182,14 @@ def alpha_map(lik: LidarLikelihood, blur_var: np.ndarray, alpha_floor: float) ->
     """
     v = np.maximum(np.asarray(blur_var, np.float64), 0.0)
     kappa = lik.sigma_e2 / (lik.q_eff * max(lik.footprint_px, 1.0))
-    return np.maximum(kappa / np.maximum(lik.sigma_l_m ** 2 + v, 1e-12), alpha_floor)
+    total = np.maximum(lik.sigma_l_m ** 2 + v, 1e-12)
+    if floor == "blur_scaled":
+        f = alpha_floor * (lik.sigma_l_m ** 2 / total)
+    elif floor == "alpha":
+        f = np.full(v.shape, float(alpha_floor))
+    else:
+        raise ValueError(f"floor: must be 'alpha' or 'blur_scaled', got {floor!r}")
+    return np.maximum(kappa / total, f)
 
 
 def frame_score_correlation(scores: list[torch.Tensor], valid: list[torch.Tensor]) -> float:

@@ -917,7 +917,7 @@ class Trainer:
 
         if blur_var is None:
             _, _, blur_var = self._phone_depth_maps()
-        a = alpha_map(lik, blur_var, self.cfg.train.alpha)
+        a = alpha_map(lik, blur_var, self.cfg.train.alpha, self.cfg.train.lidar_floor)
         return torch.from_numpy(a.reshape(-1)).to(self.device, self.data.K.dtype)
 
     def _frame_scores(self, u, v, z, row: int):

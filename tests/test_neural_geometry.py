@@ -385,3 +385,26 @@ def test_shiftable_windows_match_a_background_pixel_where_colour_cannot_tell():
     assert best(lambda p_q: g) == d_fg                                    # fattened
     assert best(lambda p_q: adaptive_support_weights(p_ref, g)) == d_fg   # still
     assert best(lambda p_q: shiftable_window_weights(p_q, p_ref, g, masks)) == d_bg
+
+
+def test_alpha_map_floor_scaled_by_the_blur_variance():
+    """``floor = "blur_scaled"``: the paper's alpha is scaled by sigma_L^2 /
+    (sigma_L^2 + v_b) like the measured weight, so it holds on smooth surfaces and
+    vanishes at a depth edge; ``"alpha"`` keeps it everywhere."""
+    from hndr_neural.lidar_likelihood import LidarLikelihood, alpha_map
+
+    sl = 1e-3
+    lik = LidarLikelihood(sigma_e2=1e-4, sigma_l_m=sl, rho=0.1, q_eff=10.0, footprint_px=50.0,
+                          blur_px=2.0, alpha_flat=0.2, pixels=1000)
+    kappa = 1e-4 / (10.0 * 50.0)                    # 2e-7: measured weight 0.2 at v_b = 0
+    v = np.array([[0.0, sl ** 2, 1e4 * sl ** 2]])
+    for alpha in (0.01, 1.0):
+        want_alpha = np.maximum(kappa / (sl ** 2 + v), alpha)
+        np.testing.assert_allclose(alpha_map(lik, v, alpha), want_alpha, rtol=1e-12)
+        want_scaled = np.maximum(kappa / (sl ** 2 + v), alpha * sl ** 2 / (sl ** 2 + v))
+        np.testing.assert_allclose(alpha_map(lik, v, alpha, "blur_scaled"), want_scaled,
+                                   rtol=1e-12)
+    got = alpha_map(lik, v, 1.0, "blur_scaled")
+    assert got[0, 0] == 1.0 and got[0, 1] == 0.5 and got[0, 2] < 1e-3
+    with pytest.raises(ValueError, match="floor"):
+        alpha_map(lik, v, 0.01, "none")

@@ -158,14 +158,21 @@ def test_training_measures_and_uses_the_weight(bundle, tmp_path):
     assert rows[-1]["lidar_sigma_mm"] == pytest.approx(1e3 * lik.sigma_l_m)
     assert 0.0 <= lik.rho <= 1.0 and 1.0 <= lik.q_eff <= 7.0
     assert lik.sigma_l_m > 0 and lik.sigma_e2 > 0 and lik.pixels >= 100
-    # the map: never below alpha, the likelihood of the measured inputs, weaker over
-    # the depth edge (the blur's own variance)
+    # the map: the likelihood of the measured inputs, over quick's floor (alpha scaled
+    # by sigma_L^2 / (sigma_L^2 + v_b): alpha on smooth surfaces, less over the depth
+    # edge, the blur's own variance)
+    assert tr.cfg.train.lidar_floor == "blur_scaled"
     amap = tr.alpha_map.numpy().reshape(96, 72)
-    assert amap.min() >= tr.cfg.train.alpha
     z_work, blur_px, v_b = tr._phone_depth_maps()
     kappa = lik.sigma_e2 / (lik.q_eff * lik.footprint_px)
-    want = np.maximum(kappa / (lik.sigma_l_m ** 2 + v_b), tr.cfg.train.alpha)
+    total = lik.sigma_l_m ** 2 + v_b
+    floor = tr.cfg.train.alpha * lik.sigma_l_m ** 2 / total
+    want = np.maximum(kappa / total, floor)
     assert amap == pytest.approx(want, rel=1e-6)
+    assert (amap >= floor * (1 - 1e-6)).all()
+    smooth = v_b < lik.sigma_l_m ** 2          # the blur adds less than the noise
+    assert smooth.sum() > 100 and amap[smooth].min() >= 0.5 * tr.cfg.train.alpha
+    assert amap.min() < tr.cfg.train.alpha    # below alpha somewhere on the edge
     assert amap.max() > 2 * tr.cfg.train.alpha      # the measurement strengthened it
     edge = edge_pixels(z_work, blur_px)
     assert np.median(amap[edge]) < 0.5 * np.median(amap[~edge])

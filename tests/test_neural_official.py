@@ -65,6 +65,10 @@ def test_official_preset_is_the_codes_elements_and_paper_the_texts():
     assert o.train.support == p.train.support == "fixed" and q.train.support == "adaptive"
     # centred patches in the paper and the code, shiftable windows in quick
     assert o.train.windows == p.train.windows == "centred" and q.train.windows == "shiftable"
+    # the LiDAR weight's lower bound: alpha (paper, code; alpha throughout anyway),
+    # scaled down by the phone depth's blur variance in quick
+    assert o.train.lidar_floor == p.train.lidar_floor == "alpha"
+    assert q.train.lidar_floor == "blur_scaled"
 
 
 def test_positional_encoding_with_and_without_pi():

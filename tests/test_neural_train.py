@@ -125,15 +125,16 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
 
 def test_mlp_lowers_ground_truth_error_below_z_avg(parallax_bundle):
     """Exact poses, fixed seed, short schedule: the refined depth is closer to the
-    ground truth than Z_avg (measured 3.94 mm vs 8.00 mm mean absolute error, 5.83 mm
-    with centred windows; a model that learns nothing gives the Z_avg error, ratio 1)."""
+    ground truth than Z_avg (measured 3.46 mm vs 8.00 mm mean absolute error, 3.93 mm
+    with the LiDAR floor at alpha, 5.51 mm with centred windows; a model that learns
+    nothing gives the Z_avg error, ratio 1)."""
     b = parallax_bundle
     z0 = z_avg(b)
     e0 = float(np.abs(z0 - b.gt_depth).mean())
     res = refine_neural(b, RefineRequest(preset="quick", seed=0, progress=False,
                                          overrides={**FAST, "epochs": 20}))
     e1 = float(np.abs(res.depth - b.gt_depth).mean())
-    assert e1 < 0.7 * e0, (e1, e0)   # measured 0.49 (centred windows: 0.73)
+    assert e1 < 0.6 * e0, (e1, e0)   # measured 0.43 (centred windows: 0.69)
 
 
 def test_resume_matches_uninterrupted_run(small_bundle, tmp_path):

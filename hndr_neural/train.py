@@ -998,6 +998,23 @@ class Trainer:
         self.alpha_map = self._alpha_map(lik, blur_var)
         return lik
 
+    def optimisation_step(self, row: int, gen: torch.Generator,
+                          bands: torch.Tensor | None = None) -> StepResult | None:
+        """One step on query row ``row``: the loss (:func:`training_step`), its
+        gradient, the optimiser's update and, with the scale gauge, the path scale
+        projected out of the pose corrections. ``None`` (nothing updated) when no
+        sample stayed inside both images."""
+        res = training_step(self.model, self.data, row, self.cfg, gen, self.weights,
+                            self.win_offsets, bands, self.alpha_map)
+        if res is None:
+            return None
+        self.optimizer.zero_grad(set_to_none=True)
+        res.loss.backward()
+        self.optimizer.step()
+        if self.gauge:
+            project_out_path_scale(self.model, self.data)
+        return res
+
     def train_epoch(self) -> dict:
         """One pass over the query frames (batch 1), then the median filter of ``C``
         and the learning-rate decay."""
@@ -1017,15 +1034,9 @@ class Trainer:
         self.model.train()
         bands = band_weights(cfg, self.epoch, self.device)
         for row in order.tolist():
-            res = training_step(self.model, self.data, row, cfg, gen, self.weights,
-                                self.win_offsets, bands, self.alpha_map)
+            res = self.optimisation_step(row, gen, bands)
             if res is None:
                 continue
-            self.optimizer.zero_grad(set_to_none=True)
-            res.loss.backward()
-            self.optimizer.step()
-            if self.gauge:
-                project_out_path_scale(self.model, self.data)
             photo_sum += res.photometric
             lidar_sum += res.lidar
             loss_sum += res.loss.detach()

@@ -3,8 +3,9 @@
 For a choice inside a preset (``train.windows = centred | shiftable``, the support,
 the robust loss) the question is what it adds to a training step, not to a run whose
 length also depends on the machine's load. Every variant gets its own trainer on the
-same bundle; each round times ``--steps`` optimisation steps (forward, backward,
-optimiser) of every trainer in turn, the order reversed every other round, in CPU
+same bundle; each round times ``--steps`` optimisation steps
+(:meth:`hndr_neural.train.Trainer.optimisation_step`: loss, backward, update, gauge)
+of every trainer in turn, the order reversed every other round, in CPU
 seconds of this process (``time.process_time``). Printed per variant: the median step
 and the median of the per-round ratios to the first variant, with its interquartile
 range.
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     from hndr_classic.bundle import load_bundle
     from hndr_classic.result import RefineRequest
     from hndr_neural.api import prepare_trainer
-    from hndr_neural.train import epoch_generator, training_step
+    from hndr_neural.train import epoch_generator
 
     torch.set_num_threads(args.threads)
     variants = [parse_variant(v) for v in args.variant]
@@ -77,13 +78,7 @@ def main(argv=None) -> int:
             gen = epoch_generator(0, rnd)
             t0 = time.process_time()
             for k in range(args.steps):
-                res = training_step(t.model, t.data, 1 + k % nq, t.cfg, gen, t.weights,
-                                    t.win_offsets, None, t.alpha_map)
-                if res is None:
-                    continue
-                t.optimizer.zero_grad(set_to_none=True)
-                res.loss.backward()
-                t.optimizer.step()
+                t.optimisation_step(1 + k % nq, gen)
             times[rnd, i] = (time.process_time() - t0) / args.steps
     base = times[:, 0]
     print(f"{args.bundle}: preset {args.preset}, {args.rounds} rounds x {args.steps} steps, "

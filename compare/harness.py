@@ -673,6 +673,7 @@ class Harness:
         metrics are recomputed, not the PE). Runs without GT metrics are left alone.
         Returns whether the record changed (the caller saves ``results.json``)."""
         from compare.commands.bundle_tools import gt_depth_metrics
+        from compare.tables import gt_range_m
         from hndr_classic.bundle import load_bundle
         from hndr_classic.metrics import evaluation_range
         from hndr_classic.result import load_depth_file, load_depth_std
@@ -683,11 +684,9 @@ class Harness:
         bundle_info = self.results["bundles"].get(rec.get("bundle"))
         if bundle_info is None:
             return False
-        if self.options.gt_range_m is not None:
-            want = evaluation_range(self.options.gt_range_m)
-        else:   # the default, or the bundle's own where the default keeps under half
-            own = bundle_info.get("gt_range_m")
-            want = evaluation_range(tuple(own) if own else None)
+        # the range asked for, or the default, or the bundle's own where the default
+        # keeps under half: what the tables and the report count
+        want = gt_range_m(self.results, rec["bundle"])
         had = ((rec["gt_min_depth_m"], rec["gt_max_depth_m"]) if "gt_min_depth_m" in rec
                else evaluation_range(None))   # records written before the range was kept
         if tuple(map(float, had)) == want:

@@ -267,12 +267,17 @@ def fig_regions(path, image, textured, near_edge, edge_source) -> Path:
     return _save(fig, path)
 
 
+def _has_edge_pixels(profiles: dict) -> bool:
+    """Whether any :func:`hndr_classic.metrics.edge_side_profile` counted a pixel."""
+    return any(sum(p["background_pixels"]) + sum(p["foreground_pixels"])
+               for p in profiles.values())
+
+
 def fig_edge_profile(path, profiles: dict) -> Path | None:
     """Mean signed error against the distance from the true depth edges, background
     side to the left, foreground side to the right, one line per method
     (:func:`hndr_classic.metrics.edge_side_profile`); ``None`` without edges."""
-    if not profiles or not any(sum(p["background_pixels"]) + sum(p["foreground_pixels"])
-                               for p in profiles.values()):
+    if not _has_edge_pixels(profiles):
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
@@ -642,7 +647,7 @@ def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]
         from hndr_classic.metrics import edge_side_profile
 
         profiles = {m: edge_side_profile(d, gt, valid) for m, d in depths.items()}
-        if any(sum(p["background_pixels"]) for p in profiles.values()):
+        if _has_edge_pixels(profiles):
             parts.append("<h3>Across depth edges</h3>")
         add("edge_profile", fig_edge_profile, profiles,
             caption="Mean signed error by distance from the true depth edges (jumps of "

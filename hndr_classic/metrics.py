@@ -73,6 +73,14 @@ def evaluation_range(gt_range_m: tuple[float, float] | None = None) -> tuple[flo
     return lo, hi
 
 
+def _valid_truth(gt: np.ndarray, border: int) -> np.ndarray:
+    """Finite, positive true depths outside the border, (H, W) bool."""
+    valid = evaluation_mask(gt, 0.0, np.inf, border)
+    with np.errstate(invalid="ignore"):
+        valid &= gt > 0
+    return valid
+
+
 def gt_range_share(
     gt_depth: np.ndarray,
     min_depth: float = GT_MIN_DEPTH_M,
@@ -98,9 +106,7 @@ def gt_range_share(
         facade) scores near 0: its metrics would describe a sliver of the image.
     """
     gt = np.asarray(gt_depth)
-    valid = evaluation_mask(gt, 0.0, np.inf, border)
-    with np.errstate(invalid="ignore"):
-        valid &= gt > 0
+    valid = _valid_truth(gt, border)
     n = int(valid.sum())
     if n == 0:
         return 0.0
@@ -145,9 +151,7 @@ def resolve_gt_range(gt_depth: np.ndarray, gt_range_m: tuple[float, float] | Non
     if gt_range_share(gt_depth, lo, hi, border) >= GT_RANGE_MIN_SHARE:
         return lo, hi, False
     gt = np.asarray(gt_depth, np.float64)
-    valid = evaluation_mask(gt, 0.0, np.inf, border)
-    with np.errstate(invalid="ignore"):
-        valid &= gt > 0
+    valid = _valid_truth(gt, border)
     if not valid.any():
         return lo, hi, False
     own_lo, own_hi = float(gt[valid].min()), float(gt[valid].max())
@@ -350,9 +354,9 @@ def edge_side_profile(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray 
         return out
     dist = ndimage.distance_transform_edt(~jumps)
     size = 2 * int(np.ceil(edges[-1])) + 1
-    g = np.where(np.isfinite(gt), gt, np.nan)
-    lo = ndimage.minimum_filter(np.nan_to_num(g, nan=np.inf), size=size, mode="nearest")
-    hi = ndimage.maximum_filter(np.nan_to_num(g, nan=-np.inf), size=size, mode="nearest")
+    finite = np.isfinite(gt)
+    lo = ndimage.minimum_filter(np.where(finite, gt, np.inf), size=size, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(finite, gt, -np.inf), size=size, mode="nearest")
     background = (gt - lo) > (hi - gt)
     err_mm = (d - gt) * 1000.0
     k = np.digitize(dist, edges) - 1          # bin index; outside the reach: -1 or nb

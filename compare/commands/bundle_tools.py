@@ -13,8 +13,7 @@ from hndr_classic.bundle import load_bundle
 from hndr_classic.errors import HndrError
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.lidar import parse_frame_spec
-from hndr_classic.metrics import GT_RANGE_MIN_SHARE as _METRICS_MIN_SHARE
-from hndr_classic.metrics import depth_metrics, uncertainty_metrics
+from hndr_classic.metrics import GT_RANGE_MIN_SHARE, depth_metrics, uncertainty_metrics
 from hndr_classic.photometric import photometric_error, resize_depth
 from hndr_classic.pose_metrics import relative_pose_errors, relative_poses
 from hndr_classic.result import (RefineRequest, load_depth_file, load_depth_std, load_result_poses,
@@ -69,10 +68,9 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
-#: Below this share of the valid ground-truth pixels inside an explicit evaluation
-#: range, the GT metrics describe a sliver of the scene: warn; the default range gives
-#: way to the bundle's own there (:func:`hndr_classic.metrics.resolve_gt_range`).
-GT_RANGE_MIN_SHARE = _METRICS_MIN_SHARE
+# Below GT_RANGE_MIN_SHARE of the valid ground-truth pixels inside an explicit
+# evaluation range, the GT metrics describe a sliver of the scene: warn; the default
+# range gives way to the bundle's own there (hndr_classic.metrics.resolve_gt_range).
 
 
 class GtRangeWarning(UserWarning):

@@ -62,7 +62,6 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     variants = [parse_variant(v) for v in args.variant]
-    labels = [args.variant[i] for i in range(len(variants))]
     trainers = []
     with load_bundle(args.bundle, warn=False) as bundle:
         for over in variants:
@@ -83,7 +82,7 @@ def main(argv=None) -> int:
     base = times[:, 0]
     print(f"{args.bundle}: preset {args.preset}, {args.rounds} rounds x {args.steps} steps, "
           f"{args.threads} thread(s), CPU seconds per step")
-    for i, label in enumerate(labels):
+    for i, label in enumerate(args.variant):
         ratio = times[:, i] / base
         q1, q3 = np.percentile(ratio, [25, 75])
         print(f"  {label:40s} {np.median(times[:, i]):.4f} s   ratio {np.median(ratio):.3f} "

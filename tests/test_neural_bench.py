@@ -122,3 +122,5 @@ def test_step_variants_script_times_each_variant(tmp_path, capsys):
     out = capsys.readouterr().out
     lines = [ln for ln in out.splitlines() if "ratio" in ln]
     assert len(lines) == 2 and "ratio 1.000" in lines[0] and "windows=shiftable" in lines[1]
+    with pytest.raises(SystemExit, match="train.windows"):   # a bad override: one line
+        mod.main([str(b), "--variant", "windows=sliding", "--rounds", "1", "--steps", "1"])

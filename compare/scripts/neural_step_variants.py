@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from hndr_classic.bundle import load_bundle
+    from hndr_classic.errors import HndrError
     from hndr_classic.result import RefineRequest
     from hndr_neural.api import prepare_trainer
     from hndr_neural.train import epoch_generator
@@ -63,11 +64,14 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     variants = [parse_variant(v) for v in args.variant]
     trainers = []
-    with load_bundle(args.bundle, warn=False) as bundle:
-        for over in variants:
-            req = RefineRequest(preset=args.preset, progress=False,
-                                overrides={**over, "num_threads": args.threads})
-            trainers.append(prepare_trainer(bundle, req)[0])
+    try:
+        with load_bundle(args.bundle, warn=False) as bundle:
+            for over in variants:
+                req = RefineRequest(preset=args.preset, progress=False,
+                                    overrides={**over, "num_threads": args.threads})
+                trainers.append(prepare_trainer(bundle, req)[0])
+    except HndrError as exc:   # a bad bundle or override: one line, no traceback
+        raise SystemExit(f"error: {exc}") from None
     nq = trainers[0].data.num_query
     times = np.zeros((args.rounds, len(trainers)))
     for rnd in range(args.rounds):

@@ -160,6 +160,38 @@ def resolve_gt_range(gt_depth: np.ndarray, gt_range_m: tuple[float, float] | Non
     return own_lo, own_hi, True
 
 
+def filled_estimate(depth: np.ndarray, fill: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """A depth map with its missing pixels (non-finite or non-positive) stood in for.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        Estimate, metres.
+    fill : (H, W) array, optional
+        Stand-in where ``depth`` is missing (the harness passes ``Z_avg``); where it
+        is ``None`` or itself missing, 0 m.
+
+    Returns
+    -------
+    est : (H, W) float64 array
+    covered : (H, W) bool array
+        Where ``depth`` itself was defined.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        covered = np.isfinite(depth) & (depth > 0)
+    if fill is None:
+        stand_in = np.zeros_like(depth)
+    else:
+        fill = np.asarray(fill, dtype=np.float64)
+        if fill.shape != depth.shape:
+            raise HndrError(f"fill: shape {fill.shape} != depth shape {depth.shape}")
+        with np.errstate(invalid="ignore"):
+            stand_in = np.where(np.isfinite(fill) & (fill > 0), fill, 0.0)
+    return np.where(covered, depth, stand_in), covered
+
+
 def depth_metrics(
     depth: np.ndarray,
     gt_depth: np.ndarray,
@@ -206,17 +238,7 @@ def depth_metrics(
         raise HndrError("gt_depth: no valid pixel in the evaluation mask (by default the "
                         f"true depths {GT_MIN_DEPTH_M}-{GT_MAX_DEPTH_M} m, or the bundle's own "
                         "range where that keeps under half; set another with --gt-range)")
-    with np.errstate(invalid="ignore"):
-        covered = np.isfinite(depth) & (depth > 0)
-    if fill is None:
-        stand_in = np.zeros_like(gt)
-    else:
-        fill = np.asarray(fill, dtype=np.float64)
-        if fill.shape != gt.shape:
-            raise HndrError(f"fill: shape {fill.shape} != gt_depth shape {gt.shape}")
-        with np.errstate(invalid="ignore"):
-            stand_in = np.where(np.isfinite(fill) & (fill > 0), fill, 0.0)
-    est = np.where(covered, depth, stand_in)
+    est, covered = filled_estimate(depth, fill)
     err = est[mask] - gt[mask]
     ae = np.abs(err) * 1000.0
     hit = covered[mask]
@@ -333,8 +355,6 @@ def edge_side_profile(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray 
         error per bin, NaN where a bin is empty), ``background_pixels`` and
         ``foreground_pixels`` (counts per bin). All lists, JSON-ready.
     """
-    from scipy import ndimage
-
     d = np.asarray(depth, np.float64)
     gt = np.asarray(gt_depth, np.float64)
     if d.shape != gt.shape:
@@ -345,19 +365,14 @@ def edge_side_profile(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray 
     m = evaluation_mask(gt) if mask is None else np.asarray(mask, bool)
     with np.errstate(invalid="ignore"):
         m = m & np.isfinite(gt) & (gt > 0) & np.isfinite(d) & (d > 0)
-    jumps = depth_jumps(np.where(np.isfinite(gt), gt, 0.0), rel_jump)
     nb = edges.size - 1
     out: dict = {"bins_px": edges.tolist(), "background_mm": [float("nan")] * nb,
                  "foreground_mm": [float("nan")] * nb, "background_pixels": [0] * nb,
                  "foreground_pixels": [0] * nb}
-    if not jumps.any():
+    sides = edge_sides(gt, edges[-1], rel_jump)
+    if sides is None:
         return out
-    dist = ndimage.distance_transform_edt(~jumps)
-    size = 2 * int(np.ceil(edges[-1])) + 1
-    finite = np.isfinite(gt)
-    lo = ndimage.minimum_filter(np.where(finite, gt, np.inf), size=size, mode="nearest")
-    hi = ndimage.maximum_filter(np.where(finite, gt, -np.inf), size=size, mode="nearest")
-    background = (gt - lo) > (hi - gt)
+    dist, background = sides
     err_mm = (d - gt) * 1000.0
     k = np.digitize(dist, edges) - 1          # bin index; outside the reach: -1 or nb
     for side, sel in (("background", background), ("foreground", ~background)):
@@ -368,6 +383,117 @@ def edge_side_profile(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray 
             if n:
                 out[f"{side}_mm"][b] = float(err_mm[pick].mean())
     return out
+
+
+def edge_sides(gt_depth: np.ndarray, reach_px: float, rel_jump: float = 0.05
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Distance to the nearest true depth edge, and which side of it each pixel is on.
+
+    Parameters
+    ----------
+    gt_depth : (H, W) array
+        Truth, metres (NaN: undefined).
+    reach_px : float
+        Farthest distance from an edge that matters: a pixel is on the *background*
+        side when its true depth is nearer the largest than the smallest true depth
+        within ``reach_px + 1`` (so that a pixel ``reach_px`` from a jump still sees
+        the jump's other side).
+    rel_jump : float
+        Relative jump between 4-neighbours that marks an edge (:func:`depth_jumps`).
+
+    Returns
+    -------
+    (dist, background) or None
+        ``dist`` (H, W) float64, pixels (0 on both sides of a jump);
+        ``background`` (H, W) bool. ``None`` where the truth has no jump.
+    """
+    from scipy import ndimage
+
+    gt = np.asarray(gt_depth, np.float64)
+    finite = np.isfinite(gt)
+    jumps = depth_jumps(np.where(finite, gt, 0.0), rel_jump)
+    if not jumps.any():
+        return None
+    dist = ndimage.distance_transform_edt(~jumps)
+    size = 2 * (int(np.ceil(reach_px)) + 1) + 1
+    lo = ndimage.minimum_filter(np.where(finite, gt, np.inf), size=size, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(finite, gt, -np.inf), size=size, mode="nearest")
+    return dist, (gt - lo) > (hi - gt)
+
+
+#: Half-width (pixels at 360 px width, scaled with the width) of the band about the
+#: true depth edges that :func:`edge_bias_split` separates from the rest: the
+#: phone depth's blur and the matching window's reach both end well inside it.
+EDGE_BIAS_REACH_PX_AT_360 = 12.0
+
+
+def edge_bias_split(depth: np.ndarray, gt_depth: np.ndarray, mask: np.ndarray,
+                    rel_jump: float = 0.05, reach_px: float | None = None) -> dict:
+    """Where a depth map's mean signed error comes from: the depth edges or the rest.
+
+    A mean error (``gt_bias_mm``) can be a global offset (a path-scale error, the
+    phone depth's own offset) or a tail at the depth edges (a background pixel
+    beside a foreground taking its depth). This splits it: with ``n`` the pixels of
+    ``mask`` and ``B`` those within ``reach_px`` of a true depth edge,
+    ``gt_bias_mm = gt_bias_from_edges_mm + (1 - gt_edge_band_share) *
+    gt_bias_elsewhere_mm`` exactly, ``gt_bias_from_edges_mm = sum_B err / n``.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        Estimate, metres, every pixel of ``mask`` defined (fill holes first, as
+        :func:`depth_metrics` does).
+    gt_depth : (H, W) array
+        Truth, metres.
+    mask : (H, W) bool array
+        Pixels counted (at least one).
+    rel_jump : float
+        Relative jump that marks an edge (5 %: object silhouettes, not a relief's
+        slopes).
+    reach_px : float, optional
+        Band half-width, pixels; default :data:`EDGE_BIAS_REACH_PX_AT_360` scaled
+        with the width.
+
+    Returns
+    -------
+    split : dict
+        ``gt_edge_band_share`` (fraction of the mask within the band, 0 without
+        edges), ``gt_bias_from_edges_mm``, ``gt_bias_elsewhere_mm`` (mean signed
+        error outside the band), ``gt_bias_background_mm`` and
+        ``gt_bias_foreground_mm`` (mean signed error within the band on each side;
+        negative background / positive foreground is foreground fattening). Keys
+        with no pixel behind them are ``None``.
+    """
+    d = np.asarray(depth, np.float64)
+    gt = np.asarray(gt_depth, np.float64)
+    if d.shape != gt.shape:
+        raise HndrError(f"depth: shape {d.shape} != gt_depth shape {gt.shape}")
+    m = np.asarray(mask, bool) & np.isfinite(gt) & np.isfinite(d)
+    n = int(m.sum())
+    if n == 0:
+        raise HndrError("edge_bias_split: no pixel to count in the mask")
+    if reach_px is None:
+        reach_px = EDGE_BIAS_REACH_PX_AT_360 * gt.shape[1] / 360.0
+    err_mm = (d - gt) * 1000.0
+    sides = edge_sides(gt, reach_px, rel_jump)
+    if sides is None:
+        band = np.zeros(gt.shape, bool)
+        background = band
+    else:
+        dist, background = sides
+        band = m & (dist <= reach_px)
+
+    def mean_or_none(sel: np.ndarray) -> float | None:
+        return float(err_mm[sel].mean()) if sel.any() else None
+
+    rest = m & ~band
+    return {
+        "gt_edge_band_share": float(band.sum() / n),
+        "gt_bias_from_edges_mm": float(err_mm[band].sum() / n),
+        "gt_bias_elsewhere_mm": mean_or_none(rest),
+        "gt_bias_background_mm": mean_or_none(band & background),
+        "gt_bias_foreground_mm": mean_or_none(band & ~background),
+    }
 
 
 def sparsification(abs_err: np.ndarray, order_key: np.ndarray,

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hndr_classic.errors import HndrError
 from hndr_classic.metrics import GT_BORDER_PX, depth_metrics, evaluation_mask
@@ -173,3 +175,67 @@ def test_edge_side_profile_on_a_hand_built_step():
     assert sum(flat["background_pixels"]) == 0 and np.isnan(flat["background_mm"]).all()
     with pytest.raises(ValueError, match="bins_px"):
         edge_side_profile(est, gt, mask, bins_px=(0.0, 2.0, 1.0))
+
+
+def test_edge_bias_split_on_a_hand_built_step():
+    """The same step: two fattened background columns (-200 mm) plus a +1 mm
+    offset everywhere. Hand-computed: within the 12 px band (columns 28-52) the
+    background side's mean is +1 - 200 * 2 / 13 mm, the foreground's +1 mm; the
+    band's share of the mean is its summed error over all mask pixels; the rest
+    reads the +1 mm offset alone."""
+    from hndr_classic.metrics import edge_bias_split
+
+    H, W, c = 60, 120, 60
+    gt = np.full((H, W), 0.4)
+    gt[:, c:] = 0.6
+    est = gt + 0.001
+    est[:, c:c + 2] = 0.401
+    mask = np.zeros((H, W), bool)
+    mask[10:-10, 10:-10] = True
+    s = edge_bias_split(est, gt, mask, reach_px=12.0)
+    rows, cols = H - 20, W - 20
+    band_cols = 12 + 1 + 12 + 1           # distances 0..12 on both sides of the jump
+    assert s["gt_edge_band_share"] == pytest.approx(band_cols / cols)
+    bg_cols = 13                          # columns 60..72
+    assert s["gt_bias_background_mm"] == pytest.approx(1.0 - 2 * 200.0 / bg_cols)
+    assert s["gt_bias_foreground_mm"] == pytest.approx(1.0)
+    assert s["gt_bias_elsewhere_mm"] == pytest.approx(1.0)
+    band_sum = band_cols * rows * 1.0 - 2 * rows * 200.0
+    assert s["gt_bias_from_edges_mm"] == pytest.approx(band_sum / (rows * cols))
+    # the identity the split is for
+    bias = float(((est - gt)[mask]).mean() * 1000.0)
+    assert bias == pytest.approx(s["gt_bias_from_edges_mm"]
+                                 + (1 - s["gt_edge_band_share"]) * s["gt_bias_elsewhere_mm"])
+    # default reach scales with the width: 12 px at 360, 4 px at 120
+    d = edge_bias_split(est, gt, mask)
+    assert d["gt_edge_band_share"] == pytest.approx((4 + 1 + 4 + 1) / cols)
+    # no edge: everything is "elsewhere", the side means have nothing behind them
+    flat = edge_bias_split(gt * 0 + 0.501, gt * 0 + 0.5, mask)
+    assert flat["gt_edge_band_share"] == 0.0 and flat["gt_bias_from_edges_mm"] == 0.0
+    assert flat["gt_bias_elsewhere_mm"] == pytest.approx(1.0)
+    assert flat["gt_bias_background_mm"] is None and flat["gt_bias_foreground_mm"] is None
+    with pytest.raises(HndrError, match="no pixel"):
+        edge_bias_split(est, gt, np.zeros((H, W), bool))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_edge_bias_split_adds_up_to_the_mean_error(seed):
+    """On random scenes of boxes with random errors, the band's part plus the rest's
+    part is the mean signed error, and the band share is a fraction."""
+    from hndr_classic.metrics import edge_bias_split
+
+    rng = np.random.default_rng(seed)
+    H, W = 40, 50
+    gt = np.full((H, W), rng.uniform(0.5, 0.7))
+    for _ in range(rng.integers(0, 4)):
+        r, c = rng.integers(0, H - 5), rng.integers(0, W - 5)
+        gt[r:r + rng.integers(3, 15), c:c + rng.integers(3, 15)] = rng.uniform(0.2, 0.45)
+    est = gt + rng.normal(0, 0.01, gt.shape)
+    mask = rng.random((H, W)) > 0.2
+    s = edge_bias_split(est, gt, mask)
+    bias = float(((est - gt)[mask]).mean() * 1000.0)
+    rest = 0.0 if s["gt_bias_elsewhere_mm"] is None else s["gt_bias_elsewhere_mm"]
+    assert 0.0 <= s["gt_edge_band_share"] <= 1.0
+    assert bias == pytest.approx(s["gt_bias_from_edges_mm"]
+                                 + (1 - s["gt_edge_band_share"]) * rest, abs=1e-9)

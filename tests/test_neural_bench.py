@@ -124,3 +124,36 @@ def test_step_variants_script_times_each_variant(tmp_path, capsys):
     assert len(lines) == 2 and "ratio 1.000" in lines[0] and "windows=shiftable" in lines[1]
     with pytest.raises(SystemExit, match="train.windows"):   # a bad override: one line
         mod.main([str(b), "--variant", "windows=sliding", "--rounds", "1", "--steps", "1"])
+
+
+def test_edge_cost_landscape_script_prints_the_cost_curve(tmp_path, capsys):
+    """compare/scripts/edge_cost_landscape.py on the tiny box scene (exact stored
+    poses): one line per band and window kind, the cost 1 at the truth by
+    construction, and on the box's foreground side the phone depth's blurred value
+    costs more than the truth (the loss separates them there); a bundle without
+    ground truth or a result without poses ends in one line."""
+    import importlib.util
+    from pathlib import Path
+
+    from compare.tiny_scene import write_tiny_bundle
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "edge_cost_landscape", root / "compare" / "scripts" / "edge_cost_landscape.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    b = write_tiny_bundle(tmp_path / "tiny.npz", num_frames=6)
+    assert mod.main([str(b), "--samples", "200"]) == 0
+    rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
+    assert rows and all(len(r) == 4 + 7 for r in rows)   # side, band, n=, kind, 7 steps
+    at_truth, at_zavg = list(mod.STEPS).index(0.0), list(mod.STEPS).index(1.0)
+    assert all(float(r[4 + at_truth]) == 1.0 for r in rows)
+    fg = [r for r in rows if r[0] == "foreground" and r[3] == "shiftable"]
+    assert fg and max(float(r[4 + at_zavg]) for r in fg) > 1.05
+    import numpy as np
+
+    bad = tmp_path / "no_poses.npz"
+    np.savez(bad, depth=np.zeros((4, 4), np.float32))
+    with pytest.raises(SystemExit, match="no T_qry_from_ref"):
+        mod.main([str(b), str(bad)])

@@ -543,10 +543,15 @@ def paper_config() -> NeuralConfig:
 
 
 def quick_config() -> NeuralConfig:
-    """For tests and the demo: minutes on 2 CPU cores at 480x360 with 30 frames.
+    """For tests and the demo: a few minutes on 2 CPU cores at 480x360 with 30 frames.
 
-    Same model and step as ``paper``; fewer epochs with a larger learning rate
-    and faster decay so most of the paper's total step size is covered. Pose
+    Same model and step as ``paper``; 60 epochs (not 200) with a larger learning
+    rate and faster decay (5e-4, 0.975 per epoch, i.e. 0.95 per 2 epochs). 60, not
+    30: on the background side of every depth edge the patch cost rises only 3-13 %
+    from the truth to the phone depth's blurred value (the foreground side's 40-90
+    %), and in 30 epochs the MLP did not move there at all (tabletop s11: median
+    offset +0 of the +60-80 mm needed, although most samples' gradients pointed the
+    right way); in 60 it moves half-way (docs/neural-solver.md, "Schedule"). Pose
     refinement is on (``train.refine_poses``, with its scale gauge): stored poses
     are never exact, and with realistic tracking error the stored path's scale
     error went straight into the depth without it (480x360, seed 11: relief 10.8,
@@ -574,9 +579,9 @@ def quick_config() -> NeuralConfig:
     patch MSE.
     """
     cfg = NeuralConfig(preset="quick")
-    cfg.train.epochs = 30
+    cfg.train.epochs = 60
     cfg.train.lr = 5e-4
-    cfg.train.lr_decay = 0.95
+    cfg.train.lr_decay = 0.975
     cfg.train.num_samples = 4096
     cfg.train.refine_poses = True
     cfg.train.support = "adaptive"

@@ -98,20 +98,25 @@ def test_epoch_vs_commit_script_times_an_exported_commit(tmp_path, capsys):
     assert "against HEAD:paper" in capsys.readouterr().out
 
 
-def test_step_variants_script_times_each_variant(tmp_path, capsys):
-    """compare/scripts/neural_step_variants.py: one trainer per variant (its override
-    in effect), a step time each, the first variant the baseline (ratio 1)."""
+def _load_script(name: str):
+    """``compare/scripts/<name>.py`` as a module (the scripts are not a package)."""
     import importlib.util
     from pathlib import Path
 
-    from compare.tiny_scene import write_tiny_bundle
-
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location(
-        "step_variants", root / "compare" / "scripts" / "neural_step_variants.py")
+    path = Path(__file__).resolve().parents[1] / "compare" / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_step_variants_script_times_each_variant(tmp_path, capsys):
+    """compare/scripts/neural_step_variants.py: one trainer per variant (its override
+    in effect), a step time each, the first variant the baseline (ratio 1)."""
+    from compare.tiny_scene import write_tiny_bundle
+
+    mod = _load_script("neural_step_variants")
     assert mod.parse_variant("windows=shiftable, robust_scale=8,refine_poses=false") == {
         "windows": "shiftable", "robust_scale": 8, "refine_poses": False}
     with pytest.raises(SystemExit, match="key=value"):
@@ -132,17 +137,9 @@ def test_edge_cost_landscape_script_prints_the_cost_curve(tmp_path, capsys):
     construction, and on the box's foreground side the phone depth's blurred value
     costs more than the truth (the loss separates them there); a bundle without
     ground truth or a result without poses ends in one line."""
-    import importlib.util
-    from pathlib import Path
-
     from compare.tiny_scene import write_tiny_bundle
 
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location(
-        "edge_cost_landscape", root / "compare" / "scripts" / "edge_cost_landscape.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _load_script("edge_cost_landscape")
     b = write_tiny_bundle(tmp_path / "tiny.npz", num_frames=6)
     assert mod.main([str(b), "--samples", "200"]) == 0
     rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]

@@ -547,9 +547,9 @@ def quick_config() -> NeuralConfig:
 
     Same model and step as ``paper``; 60 epochs (not 200) with a larger learning
     rate and faster decay (5e-4, 0.975 per epoch, i.e. 0.95 per 2 epochs). 60, not
-    30: on the background side of every depth edge the patch cost rises only 3-13 %
-    from the truth to the phone depth's blurred value (the foreground side's 40-90
-    %), and in 30 epochs the MLP did not move there at all (tabletop s11: median
+    30: on the background side of every depth edge the patch cost rises only 1-7 %
+    from the truth to the phone depth's blurred value (the foreground side's 10-57
+    %; compare/scripts/edge_cost_landscape.py), and in 30 epochs the MLP did not move there at all (tabletop s11: median
     offset +0 of the +60-80 mm needed, although most samples' gradients pointed the
     right way); in 60 it moves half-way (docs/neural-solver.md, "Schedule"). Pose
     refinement is on (``train.refine_poses``, with its scale gauge): stored poses

@@ -179,7 +179,7 @@ def test_edge_side_profile_on_a_hand_built_step():
 
 def test_edge_bias_split_on_a_hand_built_step():
     """The same step: two fattened background columns (-200 mm) plus a +1 mm
-    offset everywhere. Hand-computed: within the 12 px band (columns 28-52) the
+    offset everywhere. Hand-computed: within the 12 px band (columns 47-72) the
     background side's mean is +1 - 200 * 2 / 13 mm, the foreground's +1 mm; the
     band's share of the mean is its summed error over all mask pixels; the rest
     reads the +1 mm offset alone."""

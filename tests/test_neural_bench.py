@@ -135,8 +135,10 @@ def test_edge_cost_landscape_script_prints_the_cost_curve(tmp_path, capsys):
     """compare/scripts/edge_cost_landscape.py on the tiny box scene (exact stored
     poses): one line per band and window kind, the cost 1 at the truth by
     construction, and on the box's foreground side the phone depth's blurred value
-    costs more than the truth (the loss separates them there); a bundle without
-    ground truth or a result without poses ends in one line."""
+    costs more than the truth (the loss separates them there); a result without
+    poses ends in one line."""
+    import numpy as np
+
     from compare.tiny_scene import write_tiny_bundle
 
     mod = _load_script("edge_cost_landscape")
@@ -148,8 +150,6 @@ def test_edge_cost_landscape_script_prints_the_cost_curve(tmp_path, capsys):
     assert all(float(r[4 + at_truth]) == 1.0 for r in rows)
     fg = [r for r in rows if r[0] == "foreground" and r[3] == "shiftable"]
     assert fg and max(float(r[4 + at_zavg]) for r in fg) > 1.05
-    import numpy as np
-
     bad = tmp_path / "no_poses.npz"
     np.savez(bad, depth=np.zeros((4, 4), np.float32))
     with pytest.raises(SystemExit, match="no T_qry_from_ref"):

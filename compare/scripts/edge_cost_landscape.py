@@ -61,8 +61,7 @@ def band_costs(data, T_qry_from_ref: np.ndarray, u, v, z_gt, z_avg, patch: int) 
     from hndr_neural.train import (adaptive_support_weights, shiftable_window_masks,
                                    shiftable_window_weights, weighted_patch_ssd)
 
-    H, W = data.shape
-    offsets = window_offsets(patch, W)
+    offsets = window_offsets(patch, data.shape[1])
     patch_r, _ = sample_patches_window(data.images[0], data.shape, u, v, patch, offsets)
     support = adaptive_support_weights(patch_r, patch_weight_tensor(patch, dtype=u.dtype))
     masks = shiftable_window_masks(patch)

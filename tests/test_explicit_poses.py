@@ -403,3 +403,88 @@ def test_pose_problem_high_pass_removes_a_camera_fixed_gradient(relief_exact):
             assert r > 0.8, r
         else:
             assert float(np.abs(gx).mean()) > 0.5 * g_pat
+
+
+def test_shared_correction_is_the_precision_weighted_mean_with_frame_0s_prior():
+    # hand-computed: equal precisions P and P_0 = P give sum(delta) / (Q + 1)
+    deltas = np.array([[1.0, 0, 0, 2.0, 0, 0], [3.0, 0, 0, 0.0, 0, 0], [2.0, 0, 0, 1.0, 0, 0]])
+    prec = np.ones((3, 6))
+    c = P.shared_correction(deltas, prec, np.ones(6))
+    np.testing.assert_allclose(c, [1.5, 0, 0, 0.75, 0, 0])
+    # a frame with four times the precision counts four times
+    prec[0, 0] = 4.0
+    c = P.shared_correction(deltas, prec, np.ones(6))
+    assert c[0] == pytest.approx((4 * 1 + 3 + 2) / (4 + 1 + 1 + 1))
+    # a pure common error is recovered as Q P / (Q P + P_0) of itself
+    common = np.array([1e-5, -2e-5, 3e-6, 1e-5, 0, -4e-5])
+    c = P.shared_correction(np.tile(common, (29, 1)), np.ones((29, 6)), np.ones(6))
+    np.testing.assert_allclose(c, common * 29 / 30)
+    with pytest.raises(ValueError, match="deltas and precisions"):
+        P.shared_correction(np.zeros((3, 5)), np.ones((3, 5)), np.ones(6))
+    with pytest.raises(ValueError, match="ref_precision"):
+        P.shared_correction(np.zeros((3, 6)), np.ones((3, 6)), np.ones(3))
+
+
+def test_frame_0s_error_is_a_common_correction_of_every_relative_pose():
+    # the derivation behind shared_correction, checked by composing poses: world
+    # poses of a millimetre shake, frame 0 stored with an error; the correction
+    # from every stored relative pose to the true one is (nearly) the same vector
+    rng = np.random.default_rng(4)
+    T_true = []
+    for _ in range(9):
+        T = np.eye(4)
+        T[:3, :3] = P.so3_exp(rng.normal(0, np.radians(0.2), 3))
+        T[:3, 3] = rng.normal(0, 2e-3, 3)
+        T_true.append(T)
+    err = np.eye(4)
+    err[:3, :3] = P.so3_exp(np.radians([0.004, -0.003, 0.002]))
+    err[:3, 3] = [5e-5, -3e-5, 2e-5]
+    T0_stored = err @ T_true[0]
+    deltas = []
+    for Tq in T_true[1:]:
+        rel_true = Tq @ np.linalg.inv(T_true[0])
+        rel_stored = Tq @ np.linalg.inv(T0_stored)
+        deltas.append(P.pose_correction(rel_true, rel_stored))
+    deltas = np.array(deltas)
+    spread = deltas - deltas.mean(0)
+    # every frame sees the same rotation up to the adjoint's R_q (a 0.2 deg shake:
+    # under a percent of its size) and the same translation to a few percent (the
+    # adjoint's t x omega term, below a micron here)
+    assert np.abs(spread[:, :3]).max() < 1e-2 * np.abs(deltas[:, :3]).max()
+    assert np.abs(spread[:, 3:]).max() < 0.02 * np.abs(deltas[:, 3:]).max()
+    # and with frame 0's prior weak, the shared correction is that vector
+    c = P.shared_correction(deltas, np.ones_like(deltas), np.full(6, 1e-9))
+    np.testing.assert_allclose(c, deltas.mean(0), rtol=1e-6)
+
+
+def test_shared_reference_priors_keep_each_frames_marginal_and_centre_on_the_common_part():
+    rng = np.random.default_rng(5)
+    T_stored = {}
+    for i in range(1, 6):
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(0, 2e-3, 3)
+        T_stored[i] = T
+    base = {i: float(np.linalg.norm(T[:3, 3])) for i, T in T_stored.items()}
+    K = [np.eye(3)]
+    indep = P.make_pose_set(T_stored, base, K, {i: K for i in T_stored}, 0.01, 0.2, 0.03, 3.0)
+    shared = P.make_pose_set(T_stored, base, K, {i: K for i in T_stored}, 0.01, 0.2, 0.03, 3.0,
+                             shared_reference=True)
+    assert indep.ref_prior is None and shared.ref_prior is not None
+    for i in T_stored:
+        a, b = indep.frames[i].prior, shared.frames[i].prior
+        # own + frame 0's variance = the independent prior's
+        assert b.sigma_rot_rad ** 2 + shared.ref_prior.sigma_rot_rad ** 2 == pytest.approx(
+            a.sigma_rot_rad ** 2)
+        assert b.sigma_t_m ** 2 + shared.ref_prior.sigma_t_m ** 2 == pytest.approx(a.sigma_t_m ** 2)
+    # every frame moved by the same correction: the priors centre on it, so each
+    # frame's own correction is what the shared part leaves
+    common = np.array([np.radians(0.003), 0, 0, 0, 4e-5, 0])
+    for fp in shared.frames.values():
+        fp.T = P.apply_correction(common, fp.T)
+    assert np.all(indep.update_shared_correction() == 0)
+    c = shared.update_shared_correction()
+    rot_w = shared.frames[1].prior.precision[0]
+    np.testing.assert_allclose(c[:3], common[:3] * 5 * rot_w / (5 * rot_w + shared.ref_prior.precision[0]),
+                               rtol=1e-6)
+    for fp in shared.frames.values():
+        np.testing.assert_allclose(fp.xi, common - c, atol=1e-9)

@@ -355,7 +355,7 @@ def _load(bundle: Bundle, plan: _Plan, request: RefineRequest) -> _Run:
     poses = pose_step.make_pose_set(
         {i: bundle.T_qry_from_ref(i) for i in plan.qry}, {i: float(base_m[i]) for i in plan.qry},
         K_ref, K_qry, cfg.pose_sigma_rot_deg, cfg.pose_sigma_abs_mm, cfg.pose_sigma_rel,
-        cfg.pose_robust_k)
+        cfg.pose_robust_k, shared_reference=cfg.pose_prior_structure == "shared_reference")
     run = _Run(plan, bundle, zlow, cache, poses, bar)
     if cfg.rolling_shutter:
         poses.rolling = _rolling_state(run)
@@ -468,6 +468,7 @@ def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indice
         pp._rays.clear()
         run.bar.update(cfg.pose_iterations + 1)
     run.poses.renormalise_path_scale(scale_before)
+    run.poses.update_shared_correction()
     _readout_round(run, pp, lv, z, var, indices, velocities=True)
     problem.frames = run.poses.geometries(run.plan.qry, lv)
     problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations

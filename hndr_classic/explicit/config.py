@@ -191,6 +191,17 @@ class ClassicConfig:
     pose_robust_k : float
         Cauchy scale of the prior's Mahalanobis norm: corrections beyond about
         ``k`` sigma are penalised only logarithmically (badly tracked frames).
+    pose_prior_structure : str
+        ``"independent"`` (default): every relative pose's prior on its own.
+        ``"shared_reference"``: the rotation and ``pose_sigma_abs_mm`` parts split
+        in equal variance halves, frame ``q``'s own and frame 0's, the latter
+        shared by every relative pose (:func:`~.poses.shared_correction`; each
+        frame's marginal prior unchanged): the independent prior charges a
+        correction of frame 0's error once per frame. Measured (stop 29, 480x360
+        relief seeds 11 13 23 37 53 61 89 97, 30 frames, realistic tracking error):
+        four better, three worse, one equal, GT MAE summed 17.62 -> 16.57 mm (seed
+        89 4.97 -> 4.27, seed 13 1.67 -> 1.91); tabletop and motorcycle 89 / 97
+        within 2 %; so not the default (docs/explicit-solver.md).
     pose_iterations : int
         Gauss-Newton iterations per frame in each pose step.
     pose_max_level_pixels : int
@@ -427,6 +438,7 @@ class ClassicConfig:
     rolling_shutter_decision: str = "after_pose_round"
     readout_profile_poses: bool = True
     readout_profile_tilt: bool = False
+    pose_prior_structure: str = "independent"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -444,6 +456,7 @@ _CHOICES = {
     "rolling_shutter_decision": ("after_pose_round", "coarse"),
     "brightness": ("affine", "gain", "none"),
     "lidar_weight_final": ("measured", "alpha"),
+    "pose_prior_structure": ("independent", "shared_reference"),
 }
 _POSITIVE = {"robust_scale", "smooth_edge_tau", "conf_kappa", "max_step_px",
              "cg_tol", "depth_min_m", "pose_sigma_rot_deg", "pose_sigma_abs_mm",

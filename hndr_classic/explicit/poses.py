@@ -143,15 +143,23 @@ class FramePose:
     steps: int = 0
     rejected: int = 0
     prior_scale: float = 1.0
+    #: The correction every relative pose shares (frame 0's own error), estimated
+    #: by :meth:`PoseSet.update_shared_correction`; zero with independent priors.
+    prior_offset: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
     @property
-    def T_prior(self) -> np.ndarray:
-        """The prior's centre: the stored pose with its translation scaled by the
-        path scale the gauge has applied so far (the path-scale error is a global
-        unknown of its own; the per-frame prior is about the rest)."""
+    def T_scaled(self) -> np.ndarray:
+        """The stored pose with its translation scaled by the path scale the gauge
+        has applied so far (the path-scale error is a global unknown of its own;
+        the per-frame prior is about the rest)."""
         T = self.T_stored.copy()
         T[:3, 3] *= self.prior_scale
         return T
+
+    @property
+    def T_prior(self) -> np.ndarray:
+        """The prior's centre: :attr:`T_scaled` moved by the shared correction."""
+        return apply_correction(self.prior_offset, self.T_scaled)
 
     @property
     def xi(self) -> np.ndarray:
@@ -178,6 +186,28 @@ class PoseSet:
     #: :class:`~hndr_classic.explicit.rolling.RollingState` when the rolling-shutter
     #: model is on (its geometries give every line its own pose), else None.
     rolling: Any = None
+    #: Prior of frame 0's own correction when the frames' priors share it
+    #: (``pose_prior_structure = "shared_reference"``), else None.
+    ref_prior: PosePrior | None = None
+
+    def update_shared_correction(self) -> np.ndarray:
+        """Re-estimate the correction all relative poses share (:func:`shared_correction`)
+        from the current poses and centre every frame's prior on it.
+
+        Returns
+        -------
+        c : (6,) float64 array
+            Zero when the priors are independent.
+        """
+        if self.ref_prior is None or not self.frames:
+            return np.zeros(6)
+        fps = list(self.frames.values())
+        deltas = np.array([pose_correction(fp.T, fp.T_scaled) for fp in fps])
+        prec = np.array([fp.prior.precision for fp in fps])
+        c = shared_correction(deltas, prec, self.ref_prior.precision)
+        for fp in fps:
+            fp.prior_offset = c
+        return c
 
     def geometry(self, index: int, level: int) -> FrameGeometry:
         if self.rolling is not None:
@@ -215,7 +245,7 @@ class PoseSet:
 
 def make_pose_set(bundle_T_qry_from_ref: dict[int, np.ndarray], baselines_m: dict[int, float],
                   K_ref_levels, K_qry_levels, sigma_rot_deg: float, sigma_abs_mm: float,
-                  sigma_rel: float, robust_k: float) -> PoseSet:
+                  sigma_rel: float, robust_k: float, shared_reference: bool = False) -> PoseSet:
     """A :class:`PoseSet` at the stored poses with the configured priors.
 
     Parameters
@@ -224,14 +254,61 @@ def make_pose_set(bundle_T_qry_from_ref: dict[int, np.ndarray], baselines_m: dic
         Stored relative poses.
     baselines_m : dict frame -> float
         Stored baselines ``|c_q - c_ref|``.
+    shared_reference : bool
+        Split the per-frame rotation and ``sigma_abs`` parts of the prior, which
+        hold frame ``q``'s and frame 0's errors together, into equal halves (in
+        variance): one frame ``q``'s own, one frame 0's, shared by every frame
+        (:func:`shared_correction`). The marginal prior of each frame is unchanged.
     """
+    half = np.sqrt(0.5) if shared_reference else 1.0
     frames = {}
     for i, T in bundle_T_qry_from_ref.items():
-        s_t = float(np.hypot(sigma_abs_mm * 1e-3, sigma_rel * baselines_m[i]))
-        prior = PosePrior(float(np.radians(sigma_rot_deg)), s_t, robust_k)
+        s_t = float(np.hypot(half * sigma_abs_mm * 1e-3, sigma_rel * baselines_m[i]))
+        prior = PosePrior(float(half * np.radians(sigma_rot_deg)), s_t, robust_k)
         T = np.asarray(T, np.float64)
         frames[i] = FramePose(i, T.copy(), T.copy(), prior)
-    return PoseSet(frames, list(K_ref_levels), dict(K_qry_levels))
+    ref_prior = (PosePrior(float(half * np.radians(sigma_rot_deg)), half * sigma_abs_mm * 1e-3,
+                           robust_k) if shared_reference else None)
+    return PoseSet(frames, list(K_ref_levels), dict(K_qry_levels), ref_prior=ref_prior)
+
+
+def shared_correction(deltas: np.ndarray, precisions: np.ndarray,
+                      ref_precision: np.ndarray) -> np.ndarray:
+    """MAP of the part of every relative-pose correction that frame 0's error explains.
+
+    Every stored relative pose ``T_q T_0^-1`` carries frame 0's own tracking error
+    as well as frame ``q``'s, so the relative poses' errors are correlated: with
+    ``delta_q = c + d_q`` (``c`` frame 0's, common; ``d_q`` frame ``q``'s own, to
+    first order and up to the adjoint of ``T_q``, which at millimetre baselines
+    is the identity), independent priors on every ``delta_q`` charge a common
+    correction ``Q`` times (``Q`` frames) where it costs one frame's prior. Given
+    the frames' current corrections, the MAP of ``c`` under
+    ``sum_q |delta_q - c|^2_{P_q} + |c|^2_{P_0}`` is, per component,
+
+        c = sum_q P_q delta_q / (sum_q P_q + P_0).
+
+    Parameters
+    ----------
+    deltas : (Q, 6) array
+        Each frame's correction ``(omega, v)`` from its (path-scaled) stored pose.
+    precisions : (Q, 6) array
+        Each frame's own prior precision ``P_q`` (1 / sigma^2).
+    ref_precision : (6,) array
+        Frame 0's prior precision ``P_0``.
+
+    Returns
+    -------
+    c : (6,) float64 array
+    """
+    deltas = np.asarray(deltas, np.float64)
+    precisions = np.asarray(precisions, np.float64)
+    ref_precision = np.asarray(ref_precision, np.float64)
+    if deltas.ndim != 2 or deltas.shape[1] != 6 or precisions.shape != deltas.shape:
+        raise ValueError(f"deltas and precisions must be (Q, 6), got {deltas.shape} and "
+                         f"{precisions.shape}")
+    if ref_precision.shape != (6,):
+        raise ValueError(f"ref_precision must be (6,), got {ref_precision.shape}")
+    return (precisions * deltas).sum(0) / (precisions.sum(0) + ref_precision)
 
 
 # ------------------------------------------------------------------ data pass

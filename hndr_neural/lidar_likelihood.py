@@ -151,9 +151,11 @@ def edge_pixels(z_avg_work: np.ndarray, blur_px: float) -> np.ndarray:
 def phone_depth_sigma(z_model: np.ndarray, z_avg: np.ndarray) -> float | None:
     """``(1.4826 MAD)`` of ``z_model - z_avg`` (metres), ``None`` under :data:`MIN_PIXELS`
     (the explicit solver's :func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`,
-    every pixel counted as photometric)."""
+    every pixel counted as photometric; about the median, not the image's low-order
+    trend the explicit solver takes off since stop 29: the samples here need not be
+    an image, and the MLP was not re-measured with it)."""
     z = np.asarray(z_model, np.float64)
-    var = lidar_noise_var(z, np.asarray(z_avg, np.float64), np.ones_like(z))
+    var = lidar_noise_var(z, np.asarray(z_avg, np.float64), np.ones_like(z), trend_degree=0)
     return None if var is None else float(np.sqrt(var))
 
 

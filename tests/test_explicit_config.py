@@ -50,6 +50,10 @@ def test_json_then_overrides(tmp_path):
     ({"search_shift_px": -1}, "search_shift_px"),
     ({"fine_max_frames": 0}, "fine_max_frames"),
     ({"fine_level_pixels": -5}, "fine_level_pixels"),
+    ({"lidar_noise_trend_degree": 3}, "lidar_noise_trend_degree"),
+    ({"lidar_noise_trend_degree": -1}, "lidar_noise_trend_degree"),
+    ({"lidar_noise_trend_degree": 1.5}, "lidar_noise_trend_degree"),
+    ({"pose_prior_structure": "correlated"}, "pose_prior_structure"),
 ])
 def test_bad_fields_rejected_naming_the_key(values, key):
     with pytest.raises(ConfigError) as exc:
@@ -73,3 +77,15 @@ def test_bad_files(tmp_path):
 def test_to_dict_roundtrip():
     cfg = ClassicConfig(patch_size=5)
     assert load_config(None, cfg.to_dict()).to_dict() == cfg.to_dict()
+
+
+def test_lidar_noise_trend_degree_follows_pose_refinement_unless_set():
+    from hndr_classic.explicit.api import lidar_trend_degree
+
+    assert load_config().lidar_noise_trend_degree is None
+    assert lidar_trend_degree(load_config()) == 2
+    assert lidar_trend_degree(load_config(None, {"refine_poses": False})) == 0
+    assert lidar_trend_degree(load_config(None, {"refine_poses": False,
+                                                 "lidar_noise_trend_degree": 1})) == 1
+    assert lidar_trend_degree(load_config(None, {"lidar_noise_trend_degree": 0})) == 0
+    assert load_config(None, {"lidar_noise_trend_degree": None}).lidar_noise_trend_degree is None

@@ -264,6 +264,32 @@ def test_final_solve_on_a_path_too_short_for_its_tracking_error(tmp_path, monkey
     assert depth_metrics(without.depth, b.gt_depth)["gt_mae_mm"] > 2 * base
 
 
+def test_final_solve_measures_the_lidar_about_the_images_low_order_trend(tmp_path):
+    """A shake a quarter of the default (1.5 mm) under the default tracking error:
+    the photometric depth carries a smooth imprint of the pose error, and measured
+    with it the phone depth's error came out twice its size, so the final solve
+    weighed the LiDAR too little (1.07 x Z_avg here). Measured about the
+    difference's quadratic trend (``lidar_noise_trend_degree = 2``, the default)
+    the depth stays at the phone depth's error."""
+    from hndr_classic.synth import SynthConfig
+    from hndr_classic.synth.bundle import render_bundle
+
+    cfg = SynthConfig("relief", num_frames=20, seed=7, scale=4, shake_baseline_mm=1.5)
+    b = load_bundle(render_bundle(cfg, tmp_path / "short.npz"), warn=False)
+    base = depth_metrics(z_avg(b), b.gt_depth)["gt_mae_mm"]
+    runs = {}
+    for degree in (0, 2):
+        ov = {"uncertainty": False, "lidar_noise_trend_degree": degree}
+        res = refine_classic(b, RefineRequest(progress=False, overrides=ov))
+        assert res.extras["final_lidar_sigma_source"] == "photometric"
+        runs[degree] = (depth_metrics(res.depth, b.gt_depth)["gt_mae_mm"],
+                        res.extras["final_lidar_sigma_mm"])
+    (before, sigma_before), (ours, sigma) = runs[0], runs[2]
+    assert sigma < 0.7 * sigma_before, runs
+    assert ours < 0.97 * before, (runs, base)
+    assert ours < 1.03 * base, (runs, base)
+
+
 def test_lidar_weight_ablation_and_config():
     from compare.ablations import ABLATIONS, parse_ablations
     from hndr_classic.errors import ConfigError

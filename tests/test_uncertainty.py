@@ -314,3 +314,65 @@ def test_sweep_tie_term_is_sharp_away_from_edges_and_still_covers_them(tmp_path)
     assert m["gt_ause_mm"] < 2.5
     assert m["gt_within_2sigma_near_edge"] >= 0.85
     assert 0.6 <= m["gt_within_1sigma"] <= 0.9
+
+
+def test_image_trend_basis_columns_and_range():
+    from hndr_classic.explicit.uncertainty import image_trend_basis
+
+    rows = np.array([0, 9, 0, 9, 4])
+    cols = np.array([0, 0, 19, 19, 10])
+    A = image_trend_basis(rows, cols, (10, 20), 2)
+    assert A.shape == (5, 6)
+    # corners at +-1, columns 1, x, y, x^2, xy, y^2
+    np.testing.assert_allclose(A[3], [1, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(A[1], [1, -1, 1, 1, -1, 1])
+    np.testing.assert_allclose(A[4, 1:3], [2 * 10 / 19 - 1, 2 * 4 / 9 - 1])
+    assert image_trend_basis(rows, cols, (10, 20), 0).shape == (5, 1)
+    assert image_trend_basis(rows, cols, (10, 20), 1).shape == (5, 3)
+    with pytest.raises(ValueError, match="degree"):
+        image_trend_basis(rows, cols, (10, 20), 3)
+
+
+def test_robust_trend_residual_removes_a_quadratic_and_ignores_outliers():
+    from hndr_classic.explicit.uncertainty import image_trend_basis, robust_trend_residual
+
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(np.ones((60, 80), bool))
+    A = image_trend_basis(rows, cols, (60, 80), 2)
+    trend = A @ np.array([1e-3, 4e-3, -2e-3, 3e-3, 1e-3, -5e-3])
+    noise = rng.normal(0, 1e-3, trend.shape)
+    v = trend + noise
+    # a tenth of the pixels far off (a depth edge's band): Huber weights keep them
+    # from bending the fit
+    bad = rng.random(v.shape) < 0.1
+    v[bad] += 0.05
+    e = robust_trend_residual(v, A)
+    np.testing.assert_allclose(e[~bad], noise[~bad], atol=4e-4)
+    with pytest.raises(ValueError, match="A must be"):
+        robust_trend_residual(v, A[:10])
+
+
+def test_lidar_noise_var_measures_the_per_cell_error_about_a_smooth_field():
+    # the difference z - Z_lidar = a smooth pose-like bowl (a few mm) + the phone
+    # depth's own per-pixel error (1.5 mm): the LiDAR's own part is what is
+    # measured; degree 0 (the median only, as before) takes the bowl in too
+    from hndr_classic.explicit.uncertainty import lidar_noise_var
+
+    rng = np.random.default_rng(1)
+    H, W = 90, 120
+    y, x = np.mgrid[0:H, 0:W]
+    xn, yn = 2 * x / (W - 1) - 1, 2 * y / (H - 1) - 1
+    z_lidar = 0.4 + rng.normal(0, 1.5e-3, (H, W))
+    z = np.full((H, W), 0.4) + 4e-3 * (xn ** 2 + 0.5 * yn ** 2) + 2e-3 * xn
+    share = np.ones((H, W))
+    sigma = np.sqrt(lidar_noise_var(z, z_lidar, share))
+    assert sigma == pytest.approx(1.5e-3, rel=0.05)
+    sigma0 = np.sqrt(lidar_noise_var(z, z_lidar, share, trend_degree=0))
+    assert sigma0 > 1.5 * 1.5e-3
+    # too few photometric pixels: no measurement
+    assert lidar_noise_var(z, z_lidar, np.zeros((H, W))) is None
+    # a trend needs image coordinates; flat samples take the median only
+    with pytest.raises(ValueError, match="needs"):
+        lidar_noise_var(z.ravel(), z_lidar.ravel(), share.ravel())
+    assert lidar_noise_var(z.ravel(), z_lidar.ravel(), share.ravel(), trend_degree=0) == \
+        pytest.approx(sigma0 ** 2)

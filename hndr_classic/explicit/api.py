@@ -825,7 +825,17 @@ def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> float 
     too few pixels are photometric, :func:`~.uncertainty.lidar_noise_var`)."""
     from hndr_classic.explicit import uncertainty as unc
 
-    return unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv))
+    return unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv),
+                               trend_degree=lidar_trend_degree(run.cfg))
+
+
+def lidar_trend_degree(cfg: ClassicConfig) -> int:
+    """``cfg.lidar_noise_trend_degree``, its ``None`` resolved: 2 with pose
+    refinement (a smooth field in ``z - Z_avg`` is then taken for the pose
+    error's imprint on the photometric depth), 0 with the stored poses trusted."""
+    if cfg.lidar_noise_trend_degree is not None:
+        return cfg.lidar_noise_trend_degree
+    return 2 if cfg.refine_poses else 0
 
 
 def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int,

@@ -252,6 +252,20 @@ class ClassicConfig:
     final_iterations : int
         Gauss-Newton iterations of that extra solve (0 turns the stage off, as
         ``"alpha"``).
+    lidar_noise_trend_degree : int or None
+        ``sigma_L`` is the spread of ``z - Z_avg`` about its robust polynomial
+        trend over the image of this degree (0, 1 or 2; 0 is the median, the
+        behaviour before stop 29). ``None`` (default): 2 with ``refine_poses``, 0
+        without. A smooth field in ``z - Z_avg`` is the photometric depth's
+        imprint of the pose error or a low-order error of the phone depth, and
+        the difference cannot tell which. With uncertain poses it is taken for the
+        former (a rotation's flow, and the inverse-depth change that absorbs it,
+        is quadratic in the image coordinates; the pose priors allow imprints of
+        several mm, and on bundles whose phone depth has a smooth bias of its
+        own it was measured better on 21 of 29, docs/explicit-solver.md); with
+        the stored poses trusted the solver's own model has no such imprint, so the
+        field is the phone depth's error and counts in ``sigma_L``
+        (:func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`).
     lidar_scale_sigma : float
         Relative standard deviation of the LiDAR's global scale (the scale gauge
         weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
@@ -439,6 +453,7 @@ class ClassicConfig:
     readout_profile_poses: bool = True
     readout_profile_tilt: bool = False
     pose_prior_structure: str = "independent"
+    lidar_noise_trend_degree: int | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -521,7 +536,7 @@ def _coerce(name: str, value, default):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name}: expected a number or null, got {value!r}")
         return float(value)
-    if name in ("max_frames_per_pass", "fine_max_frames"):
+    if name in ("max_frames_per_pass", "fine_max_frames", "lidar_noise_trend_degree"):
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, int):
@@ -597,6 +612,9 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
     if cfg.search_alpha is not None and not 0 <= cfg.search_alpha < float("inf"):
         raise ConfigError(f"search_alpha: must be a finite number >= 0 or null, "
                           f"got {cfg.search_alpha}")
+    if cfg.lidar_noise_trend_degree not in (None, 0, 1, 2):
+        raise ConfigError(f"lidar_noise_trend_degree: must be 0, 1, 2 or null, got "
+                          f"{cfg.lidar_noise_trend_degree}")
     if cfg.fine_max_frames is not None and cfg.fine_max_frames < 1:
         raise ConfigError(f"fine_max_frames: must be >= 1 or null, got {cfg.fine_max_frames}")
     if cfg.max_frames_per_pass is not None and cfg.max_frames_per_pass < 1:

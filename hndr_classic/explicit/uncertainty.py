@@ -566,21 +566,101 @@ def estimate_depth_uncertainty(*, z: np.ndarray, c0: np.ndarray | None, fine: Le
     return DepthUncertainty(var_photo, var_scale, var_tie, fine.noise_var(), fine.tau(), sig)
 
 
+def image_trend_basis(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int],
+                      degree: int) -> np.ndarray:
+    """Monomials ``x^i y^j`` (``i + j <= degree``) of centred image coordinates.
+
+    Parameters
+    ----------
+    rows, cols : (N,) int arrays
+        Pixel positions on an image of ``shape`` (H, W).
+    degree : int
+        0, 1 or 2.
+
+    Returns
+    -------
+    A : (N, (degree + 1)(degree + 2) / 2) float64 array
+        Columns ``1, x, y, x^2, x y, y^2`` (as far as ``degree``), with
+        ``x = 2 col / (W - 1) - 1`` and ``y = 2 row / (H - 1) - 1`` in [-1, 1].
+    """
+    if degree not in (0, 1, 2):
+        raise ValueError(f"degree must be 0, 1 or 2, got {degree!r}")
+    H, W = shape
+    x = 2.0 * np.asarray(cols, np.float64) / max(W - 1, 1) - 1.0
+    y = 2.0 * np.asarray(rows, np.float64) / max(H - 1, 1) - 1.0
+    cols_ = [np.ones_like(x)]
+    if degree >= 1:
+        cols_ += [x, y]
+    if degree >= 2:
+        cols_ += [x * x, x * y, y * y]
+    return np.stack(cols_, -1)
+
+
+def robust_trend_residual(values: np.ndarray, A: np.ndarray, iterations: int = 8,
+                          huber_k: float = 1.345) -> np.ndarray:
+    """``values`` minus their robust least-squares fit on the columns of ``A``.
+
+    Iteratively reweighted least squares with Huber weights at ``huber_k`` robust
+    sigmas (``1.4826 MAD`` of the current residual), so a minority of outliers
+    (depth edges, a textureless patch) does not bend the trend.
+
+    Parameters
+    ----------
+    values : (N,) array
+    A : (N, P) array
+        The trend's basis (:func:`image_trend_basis`).
+
+    Returns
+    -------
+    residual : (N,) float64 array
+    """
+    r = np.asarray(values, np.float64)
+    A = np.asarray(A, np.float64)
+    if A.ndim != 2 or A.shape[0] != r.shape[0]:
+        raise ValueError(f"A must be (N, P) with N = {r.shape[0]}, got {A.shape}")
+    w = np.ones_like(r)
+    e = r - np.median(r)
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(A * sw[:, None], r * sw, rcond=None)[0]
+        e = r - A @ coef
+        k = huber_k * 1.4826 * float(np.median(np.abs(e))) + 1e-300
+        w = np.minimum(1.0, k / np.maximum(np.abs(e), 1e-300))
+    return e
+
+
 def lidar_noise_var(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray,
-                    exclude: np.ndarray | None = None, min_share: float = 0.5) -> float | None:
-    """Robust variance of ``z - Z_lidar`` where the depth is mostly photometric.
+                    exclude: np.ndarray | None = None, min_share: float = 0.5,
+                    trend_degree: int = 2) -> float | None:
+    """Robust variance of ``z - Z_lidar`` where the depth is mostly photometric,
+    about its low-order trend over the image.
 
     There (``c0 >= min_share``, away from the sweep's depth-edge windows
     ``exclude``) the refined depth is set by the images, so its difference to the
     phone depth measures the phone depth's own error, blur of fine relief
-    included. ``(1.4826 MAD)^2``; ``None`` with fewer than 100 such pixels.
+    included. What the LiDAR term models is an error of each depth cell of its
+    own; a smooth field shared by the whole image is not that: the photometric
+    depth's error from a pose error is one (a rotation's flow is quadratic in the
+    image coordinates, and so is the inverse-depth change that absorbs it), and so
+    is a low-order error of the phone depth. Taken into the spread, such a field
+    made ``sigma_L`` 4.0 mm on a short-path relief whose phone depth is off by
+    1.95 mm (docs/explicit-solver.md, "Final solve"). So the difference is taken
+    about its robust fit on :func:`image_trend_basis` of ``trend_degree`` (0: its
+    median, the previous behaviour). ``(1.4826 MAD)^2``; ``None`` with fewer than
+    100 such pixels.
     """
     ok = np.isfinite(z) & np.isfinite(z_lidar) & (share >= min_share)
+    if trend_degree > 0 and ok.ndim != 2:
+        raise ValueError(f"a trend of degree {trend_degree} needs (H, W) maps, got shape "
+                         f"{ok.shape}")
     if exclude is not None:
         ok &= ~exclude
     if ok.sum() < 100:
         return None
     r = (z - z_lidar)[ok]
+    if trend_degree > 0:
+        rows, cols = np.nonzero(ok)
+        r = robust_trend_residual(r, image_trend_basis(rows, cols, ok.shape, trend_degree))
     return float((1.4826 * np.median(np.abs(r - np.median(r)))) ** 2)
 
 

@@ -80,7 +80,7 @@ def test_to_dict_roundtrip():
 
 
 def test_lidar_noise_trend_degree_follows_pose_refinement_unless_set():
-    from hndr_classic.explicit.api import lidar_trend_degree
+    from hndr_classic.explicit.config import lidar_trend_degree
 
     assert load_config().lidar_noise_trend_degree is None
     assert lidar_trend_degree(load_config()) == 2

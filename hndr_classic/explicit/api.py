@@ -30,7 +30,7 @@ import numpy as np
 
 from hndr_classic.bundle.reader import Bundle
 from hndr_classic.errors import HndrError
-from hndr_classic.explicit.config import ClassicConfig, load_config
+from hndr_classic.explicit.config import ClassicConfig, lidar_trend_degree, load_config
 from hndr_classic.explicit import brightness
 from hndr_classic.explicit import poses as pose_step
 from hndr_classic.explicit.model import LevelProblem
@@ -828,14 +828,6 @@ def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> float 
     return unc.lidar_noise_var(z, run.z_lidar(lv), share, _active_on(run, lv),
                                trend_degree=lidar_trend_degree(run.cfg))
 
-
-def lidar_trend_degree(cfg: ClassicConfig) -> int:
-    """``cfg.lidar_noise_trend_degree``, its ``None`` resolved: 2 with pose
-    refinement (a smooth field in ``z - Z_avg`` is then taken for the pose
-    error's imprint on the photometric depth), 0 with the stored poses trusted."""
-    if cfg.lidar_noise_trend_degree is not None:
-        return cfg.lidar_noise_trend_degree
-    return 2 if cfg.refine_poses else 0
 
 
 def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int,

@@ -567,6 +567,15 @@ def _coerce(name: str, value, default):
     return value
 
 
+def lidar_trend_degree(cfg: ClassicConfig) -> int:
+    """``cfg.lidar_noise_trend_degree``, its ``None`` resolved: 2 with pose
+    refinement (a smooth field in ``z - Z_avg`` is then taken for the pose
+    error's imprint on the photometric depth), 0 with the stored poses trusted."""
+    if cfg.lidar_noise_trend_degree is not None:
+        return cfg.lidar_noise_trend_degree
+    return 2 if cfg.refine_poses else 0
+
+
 def validate(cfg: ClassicConfig) -> ClassicConfig:
     """Range checks of every field; raises :class:`ConfigError` naming the key."""
     defaults = ClassicConfig()

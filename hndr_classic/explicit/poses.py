@@ -24,6 +24,9 @@ per-frame prior pulled every translation back to the stored path's scale), and
 (sigma_rel |b_q|)^2)`` (``b_q`` the stored baseline: tracking error grows with the
 path). ``rho_prior(m2) = k^2 log(1 + m2 / k^2)`` is Cauchy, so a few badly tracked
 frames can move well beyond the prior's sigma when the images ask for it.
+The priors are independent per frame by default; ``pose_prior_structure =
+"shared_reference"`` gives them frame 0's error as a shared part
+(:func:`shared_correction`).
 A Gauss-Newton step solves a 6x6 system per frame::
 
     (N / var + w_p S^-2) delta = -(b / var + w_p S^-2 xi),   w_p = 1 / (1 + m2 / k^2)

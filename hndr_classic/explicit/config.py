@@ -262,7 +262,7 @@ class ClassicConfig:
         former (a rotation's flow, and the inverse-depth change that absorbs it,
         is quadratic in the image coordinates; the pose priors allow imprints of
         several mm, and on bundles whose phone depth has a smooth bias of its
-        own it was measured better on 21 of 29, docs/explicit-solver.md); with
+        own it was measured better on 21 of 31, docs/explicit-solver.md); with
         the stored poses trusted the solver's own model has no such imprint, so the
         field is the phone depth's error and counts in ``sigma_L``
         (:func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`).

@@ -829,7 +829,6 @@ def _lidar_noise(run: _Run, z: np.ndarray, share: np.ndarray, lv: int) -> float 
                                trend_degree=lidar_trend_degree(run.cfg))
 
 
-
 def _alpha_likelihood(run: _Run, noise_var: float, n_frames: int, level_pixels: int,
                       area: float) -> float:
     """The LiDAR weight on a level, :func:`~.uncertainty.likelihood_alpha` with the

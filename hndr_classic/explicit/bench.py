@@ -116,7 +116,7 @@ def evaluate(bundle_path, out_path, frames="all",
     gt = b.gt_depth
     mask = evaluation_mask(gt, lo, hi) if gt is not None else None
     # A real phone bundle has no ground truth: PE and timing only.
-    maps = [("zavg", d_z), ("classic", d_c)] + ([("gt", b.gt_depth)] if b.gt_depth is not None else [])
+    maps = [("zavg", d_z), ("classic", d_c)] + ([("gt", gt)] if gt is not None else [])
     for name, d in maps:
         pe = photometric_error(b, np.nan_to_num(d, nan=1.0), frames=fr)
         out[f"{name}_pe_mse"] = pe.mse

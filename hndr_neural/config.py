@@ -280,6 +280,13 @@ class TrainConfig:
         surfaces, ~0 at a depth edge, whose phone depth is off by up to half the
         step: there ``alpha`` times a 100 mm error squared is as large as a whole
         patch's photometric cost, and held the depth at the blurred phone depth).
+    lidar_noise_trend_degree : int
+        The measured weight's ``sigma_L`` is the robust spread of the model's depth
+        minus the phone depth about their difference's median (0) or its robust
+        trend over the image of this degree (1, 2; the explicit solver's
+        ``lidar_noise_trend_degree``): a smooth field over the whole image (the
+        imprint of a pose error, a low-order error of the phone depth) is not an
+        error of each depth cell.
     """
 
     epochs: int = 200
@@ -323,6 +330,7 @@ class TrainConfig:
     lidar_weight: str = "alpha"
     lidar_weight_start: float = 0.5
     lidar_floor: str = "alpha"
+    lidar_noise_trend_degree: int = 0
 
 
 @dataclass
@@ -492,6 +500,7 @@ class NeuralConfig:
         _choice(t.lidar_weight, "train.lidar_weight", ("alpha", "measured"))
         _num(t.lidar_weight_start, "train.lidar_weight_start", 0.0, 1.0)
         _choice(t.lidar_floor, "train.lidar_floor", ("alpha", "blur_scaled"))
+        _int(t.lidar_noise_trend_degree, "train.lidar_noise_trend_degree", 0, 2)
         if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
             raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
                               "path's scale by it; it must be positive with pose_scale_gauge")

@@ -148,14 +148,44 @@ def edge_pixels(z_avg_work: np.ndarray, blur_px: float) -> np.ndarray:
     return (hi - lo) > EDGE_RANGE_REL * lo
 
 
-def phone_depth_sigma(z_model: np.ndarray, z_avg: np.ndarray) -> float | None:
-    """``(1.4826 MAD)`` of ``z_model - z_avg`` (metres), ``None`` under :data:`MIN_PIXELS`
-    (the explicit solver's :func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`,
-    every pixel counted as photometric; about the median, not the image's low-order
-    trend the explicit solver takes off since stop 29: the samples here need not be
-    an image, and the MLP was not re-measured with it)."""
-    z = np.asarray(z_model, np.float64)
-    var = lidar_noise_var(z, np.asarray(z_avg, np.float64), np.ones_like(z), trend_degree=0)
+def phone_depth_sigma(z_model: np.ndarray, z_avg: np.ndarray,
+                      pixels: tuple[np.ndarray, np.ndarray, tuple[int, int]] | None = None,
+                      trend_degree: int = 0) -> float | None:
+    """``(1.4826 MAD)`` of ``z_model - z_avg`` (metres), ``None`` under :data:`MIN_PIXELS`.
+
+    The explicit solver's :func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`,
+    every pixel counted as photometric: about the median (``trend_degree = 0``) or
+    about the difference's robust low-order trend over the image (1 or 2, which
+    needs ``pixels``), so that a smooth field shared by the whole image, the imprint
+    of a pose error or a low-order error of the phone depth, is not read as the
+    phone depth's error of each cell (``train.lidar_noise_trend_degree``).
+
+    Parameters
+    ----------
+    z_model, z_avg : (P,) arrays
+        The model's and the phone's depth at the same pixels (metres).
+    pixels : (rows, cols, shape), optional
+        The pixels' integer positions, (P,) each, on an image of ``shape`` (H, W);
+        distinct pixels.
+    trend_degree : int
+        0, 1 or 2.
+    """
+    z = np.asarray(z_model, np.float64).ravel()
+    zl = np.asarray(z_avg, np.float64).ravel()
+    if z.shape != zl.shape:
+        raise ValueError(f"z_model and z_avg must have the same size, got {z.shape} and {zl.shape}")
+    if trend_degree == 0:
+        var = lidar_noise_var(z, zl, np.ones_like(z), trend_degree=0)
+    else:
+        if pixels is None:
+            raise ValueError(f"a trend of degree {trend_degree} needs the pixels' positions")
+        rows, cols, shape = pixels
+        # lidar_noise_var fits the trend over the finite pixels of two maps
+        z_map = np.full(shape, np.nan)
+        zl_map = np.full(shape, np.nan)
+        z_map[rows, cols] = z
+        zl_map[rows, cols] = zl
+        var = lidar_noise_var(z_map, zl_map, np.ones(shape), trend_degree=trend_degree)
     return None if var is None else float(np.sqrt(var))
 
 

@@ -1087,7 +1087,10 @@ class Trainer:
             z, _ = query_depth(self.model, data, cfg, u, v, zl,
                                bands=band_weights(cfg, self.epoch, self.device))
         self.model.train(was_training)
-        sigma_l = phone_depth_sigma(z.double().cpu().numpy(), zl.double().cpu().numpy())
+        sigma_l = phone_depth_sigma(
+            z.double().cpu().numpy(), zl.double().cpu().numpy(),
+            pixels=(v.long().cpu().numpy(), u.long().cpu().numpy(), data.shape),
+            trend_degree=cfg.train.lidar_noise_trend_degree)
         nq = data.num_query
         rows = sorted({1 + round(i * (nq - 1) / max(max_frames - 1, 1))
                        for i in range(min(max_frames, nq))})

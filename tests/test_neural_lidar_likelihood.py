@@ -85,6 +85,34 @@ def test_phone_depth_sigma_is_robust():
     assert phone_depth_sigma(np.ones(99), np.zeros(99)) is None
 
 
+def test_phone_depth_sigma_about_the_low_order_trend():
+    # scattered distinct pixels of a 120x160 image: 1 mm noise on a smooth 6 mm
+    # bowl-and-tilt field (a pose error's imprint), 2 % gross outliers
+    rng = np.random.default_rng(4)
+    shape = (120, 160)
+    idx = rng.choice(shape[0] * shape[1], 3000, replace=False)
+    rows, cols = idx // shape[1], idx % shape[1]
+    x = 2.0 * cols / (shape[1] - 1) - 1.0
+    y = 2.0 * rows / (shape[0] - 1) - 1.0
+    field = 0.003 * (x * x + y * y) + 0.002 * x - 0.001 * y * x
+    noise = 0.001 * rng.standard_normal(idx.size)
+    noise[:60] = 0.2
+    z_avg = np.full(idx.size, 0.5)
+    z = z_avg + field + noise
+    flat = phone_depth_sigma(z, z_avg)
+    trend = phone_depth_sigma(z, z_avg, pixels=(rows, cols, shape), trend_degree=2)
+    assert trend == pytest.approx(0.001, rel=0.08)
+    assert flat > 1.5 * trend                       # the field read as per-cell error
+    # a field of degree 1 is taken off by degree 1 already
+    tilt = z_avg + 0.004 * x + noise
+    assert phone_depth_sigma(tilt, z_avg, pixels=(rows, cols, shape),
+                             trend_degree=1) == pytest.approx(0.001, rel=0.08)
+    with pytest.raises(ValueError, match="positions"):
+        phone_depth_sigma(z, z_avg, trend_degree=2)
+    with pytest.raises(ValueError, match="same size"):
+        phone_depth_sigma(z[:-1], z_avg)
+
+
 def test_likelihood_state_round_trip_and_bad_states():
     lik = _lik()
     assert LidarLikelihood.from_state(lik.state()) == lik
@@ -104,6 +132,9 @@ def test_config_checks():
         load_config("quick", overrides={"lidar_weight": "often"})
     with pytest.raises(ConfigError, match="lidar_weight_start"):
         load_config("quick", overrides={"lidar_weight_start": 1.5})
+    for bad in (3, -1, True, 1.5):
+        with pytest.raises(ConfigError, match="lidar_noise_trend_degree"):
+            load_config("quick", overrides={"lidar_noise_trend_degree": bad})
     assert load_config("quick").train.lidar_weight == "measured"
     assert load_config("quick").train.robust == "cauchy"
     assert load_config("paper").train.robust == "none" == load_config("official").train.robust

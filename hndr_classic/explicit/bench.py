@@ -27,9 +27,13 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from hndr_classic.atomic import atomic_open
 
 SCENES = ("relief", "tabletop", "motorcycle")
 
@@ -158,9 +162,30 @@ def _ensure_bundle(work: Path, scene: str, frames: int, scale: int, seed: int) -
     return path
 
 
-def main(argv=None) -> int:
-    if argv and argv[0] == "--_child":
-        return _child(*argv[1:6])
+@dataclass(frozen=True)
+class _Setup:
+    """What every solver run of one bench shares.
+
+    Attributes
+    ----------
+    work : Path
+        Folder of the synthesised bundles and the runs' outputs.
+    overrides : dict
+        ClassicConfig fields from ``--config``.
+    threads : int
+        BLAS/OpenMP threads of each child (0: the environment's).
+    gt_range : (float, float) or None
+        True depths (m) the GT metrics count; None for the default.
+    """
+
+    work: Path
+    overrides: dict[str, Any]
+    threads: int
+    gt_range: tuple[float, float] | None
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """Parse the command line of ``hndr bench classic``."""
     ap = argparse.ArgumentParser(prog="hndr bench classic", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bundles", nargs="*", help="bundles to use (default: synthesise)")
@@ -181,107 +206,146 @@ def main(argv=None) -> int:
                          "(refine_poses=false), exact (true poses in place of the stored)")
     ap.add_argument("--gt-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                     help="true depths (m) the GT metrics count (default 0.15 0.65)")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    from hndr_classic.bundle import load_bundle
+
+def _checked_gt_range(gt_range: list[float] | None) -> tuple[float, float] | None:
+    """``--gt-range`` as a tuple; SystemExit if it is invalid."""
     from hndr_classic.metrics import evaluation_range
 
+    checked = (gt_range[0], gt_range[1]) if gt_range is not None else None
     try:
-        evaluation_range(args.gt_range)   # checked before any solve
-        gt_range = tuple(args.gt_range) if args.gt_range is not None else None
+        evaluation_range(checked)   # checked before any solve
+        return checked
     except ValueError as exc:
         raise SystemExit(f"--gt-range: {exc}") from None
 
-    work = Path(args.work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    overrides = json.loads(Path(args.config).read_text()) if args.config else {}
-    bundles = [Path(p) for p in args.bundles]
-    if not bundles:
-        bundles = [_ensure_bundle(work, s, args.frames, args.scale, args.seed)
-                   for s in args.scenes.split(",")]
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+
+def _prepare_bundles(args: argparse.Namespace, work: Path) -> list[Path]:
+    """The bundles given, or else one synthesised per ``--scenes`` entry."""
+    if args.bundles:
+        return [Path(p) for p in args.bundles]
+    return [_ensure_bundle(work, s, args.frames, args.scale, args.seed)
+            for s in args.scenes.split(",")]
+
+
+def _parse_variants(spec: str) -> list[str]:
+    """The pose variants of ``--variants``; SystemExit on an unknown or empty list."""
+    variants = [v.strip() for v in spec.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
-        raise SystemExit(f"--variants: choose from {', '.join(VARIANTS)}, got {args.variants!r}")
-    rows = []
-    row_paths = []
-    for bp in bundles:
-        for variant in variants:
-            out = work / f"{bp.stem}.classic.{variant}.npz"
-            run = _run_child(bp, out, overrides, "all", args.threads, variant)
-            ev = evaluate(bp, out, gt_range_m=gt_range)
-            if variant == "exact":
-                # the run was given the true poses: its starting pose error is zero
-                for key in [k for k in ev if k.startswith("pose_stored_")]:
-                    ev[key] = 0.0
-            rows.append({"bundle": bp.name, "variant": variant, **run, **ev})
-            row_paths.append(bp)
-    bundles = row_paths
+        raise SystemExit(f"--variants: choose from {', '.join(VARIANTS)}, got {spec!r}")
+    return variants
+
+
+def _run_variant(bp: Path, variant: str, setup: _Setup) -> dict[str, Any]:
+    """Solve one bundle in one pose variant and evaluate it: one row of the tables."""
+    out = setup.work / f"{bp.stem}.classic.{variant}.npz"
+    run = _run_child(bp, out, setup.overrides, "all", setup.threads, variant)
+    ev = evaluate(bp, out, gt_range_m=setup.gt_range)
+    if variant == "exact":
+        # the run was given the true poses: its starting pose error is zero
+        for key in [k for k in ev if k.startswith("pose_stored_")]:
+            ev[key] = 0.0
+    return {"bundle": bp.name, "variant": variant, **run, **ev}
+
+
+def _add_setting(row: dict[str, Any], bp: Path) -> None:
+    """Add the bundle's size, its setting and the targets of issue 3 to ``row``."""
+    from hndr_classic.bundle import load_bundle
+
     # Targets of issue 3 depend on the setting: full resolution (1920x1440, 120
     # frames) or the 480x360 / 30-frame one. Read each bundle's size from its file
     # rather than from its name.
-    for r, bp in zip(rows, bundles):
-        with load_bundle(bp, warn=False) as b:
-            r["image_shape"] = list(b.image_shape)
-            r["num_frames"] = b.num_frames
-        full = r["image_shape"][1] >= 1440
-        r["setting"] = "full" if full else "reduced"
-        r["mae_target"] = 0.5 if full else 0.8
-        r["time_target_s"] = 120.0 if full else 10.0
-        r["rss_target_mb"] = 3000.0 if full else None
-    for r in rows:
-        r["label"] = f"{r['bundle']}:{r['variant']}"
+    with load_bundle(bp, warn=False) as b:
+        row["image_shape"] = list(b.image_shape)
+        row["num_frames"] = b.num_frames
+    full = row["image_shape"][1] >= 1440
+    row["setting"] = "full" if full else "reduced"
+    row["mae_target"] = 0.5 if full else 0.8
+    row["time_target_s"] = 120.0 if full else 10.0
+    row["rss_target_mb"] = 3000.0 if full else None
+
+
+def _judge_targets(row: dict[str, Any]) -> None:
+    """Add the MAE ratio and the met / missed flags of each target to ``row``.
+
+    A flag is None where its target does not apply (no ground truth, no RSS target).
+    """
+    ratio = meets_mae = None
+    if "zavg_gt_mae_mm" in row:
+        ratio = row["classic_gt_mae_mm"] / row["zavg_gt_mae_mm"]
+        meets_mae = bool(ratio <= row["mae_target"])
+    row["mae_ratio"] = ratio
+    row["meets_mae"] = meets_mae
+    row["meets_pe"] = bool(row["classic_pe_mse"] <= row["zavg_pe_mse"])
+    row["meets_time"] = bool(row["wall_s"] <= row["time_target_s"])
+    row["meets_rss"] = None if row["rss_target_mb"] is None else bool(
+        row["rss_mb"] <= row["rss_target_mb"])
+    flat = row.get("textureless_excess_mm")
+    row["meets_textureless"] = None if flat is None else bool(flat <= 0.2)
+    row["pe_halfway"] = None if "gt_pe_mse" not in row else bool(
+        row["classic_pe_mse"] <= 0.5 * (row["zavg_pe_mse"] + row["gt_pe_mse"]))
+
+
+def _print_summary(rows: list[dict[str, Any]]) -> None:
+    """Print the fixed-width table of errors, PE, times and RSS, one line a row."""
     print(f"\n{'bundle:variant':42s} {'zavg mm':>8s} {'classic':>8s} {'ratio':>6s} {'PE zavg':>8s} "
           f"{'PE cls':>8s} {'PE gt':>8s} {'flat+mm':>7s} {'t zavg':>7s} {'t cls':>7s} "
           f"{'x zavg':>7s} {'RSS MB':>7s}")
     for r in rows:
-        has_gt = "zavg_gt_mae_mm" in r
-        ratio = r["classic_gt_mae_mm"] / r["zavg_gt_mae_mm"] if has_gt else None
-        r["mae_ratio"] = ratio
-        r["meets_mae"] = bool(ratio <= r["mae_target"]) if has_gt else None
-        r["meets_pe"] = bool(r["classic_pe_mse"] <= r["zavg_pe_mse"])
-        r["meets_time"] = bool(r["wall_s"] <= r["time_target_s"])
-        r["meets_rss"] = None if r["rss_target_mb"] is None else bool(
-            r["rss_mb"] <= r["rss_target_mb"])
         print(f"{r['label']:42s} {_na(r.get('zavg_gt_mae_mm'), '8.3f', 8)} "
-              f"{_na(r.get('classic_gt_mae_mm'), '8.3f', 8)} {_na(ratio, '6.2f', 6)} "
+              f"{_na(r.get('classic_gt_mae_mm'), '8.3f', 8)} {_na(r['mae_ratio'], '6.2f', 6)} "
               f"{r['zavg_pe_mse']:8.3f} {r['classic_pe_mse']:8.3f} "
               f"{_na(r.get('gt_pe_mse'), '8.3f', 8)} "
               f"{r.get('textureless_excess_mm', np.nan):7.3f} {r['zavg_s']:7.2f} "
               f"{r['wall_s']:7.2f} {r['wall_s'] / max(r['zavg_s'], 1e-9):7.1f} "
               f"{r['rss_mb']:7.0f}")
+
+
+def _ok(flag: bool | None) -> str:
+    """``OK`` for a met target, ``MISS`` otherwise."""
+    return "OK" if flag else "MISS"
+
+
+def _print_verdicts(rows: list[dict[str, Any]]) -> None:
+    """Print the targets of issue 3 and, per row, which of them it meets."""
     print("targets: full resolution: mae ratio <= 0.5, time <= 120 s, RSS <= 3000 MB; "
           "480x360: mae ratio <= 0.8, time <= 10 s; both: PE classic <= PE zavg, "
           "textureless regions <= Z_avg + 0.2 mm")
     for r in rows:
-        flat = r.get("textureless_excess_mm")
-        r["meets_textureless"] = None if flat is None else bool(flat <= 0.2)
-        flat_s = "n/a" if flat is None else ("OK" if r["meets_textureless"] else "MISS")
-        r["pe_halfway"] = None if "gt_pe_mse" not in r else bool(
-            r["classic_pe_mse"] <= 0.5 * (r["zavg_pe_mse"] + r["gt_pe_mse"]))
-        rss_s = "" if r["meets_rss"] is None else f", RSS {'OK' if r['meets_rss'] else 'MISS'}"
+        flat_s = "n/a" if r["meets_textureless"] is None else _ok(r["meets_textureless"])
+        rss_s = "" if r["meets_rss"] is None else f", RSS {_ok(r['meets_rss'])}"
         mae_s = "n/a (no ground truth)" if r["meets_mae"] is None else \
-            f"{'OK' if r['meets_mae'] else 'MISS'} (<= {r['mae_target']})"
+            f"{_ok(r['meets_mae'])} (<= {r['mae_target']})"
         half_s = "" if r["pe_halfway"] is None else \
             f" (half-way to GT: {'yes' if r['pe_halfway'] else 'no'})"
         print(f"  {r['label']} ({r['setting']} {r['image_shape'][0]}x{r['image_shape'][1]}, "
-              f"{r['num_frames']} frames): mae {mae_s}, PE {'OK' if r['meets_pe'] else 'MISS'}"
+              f"{r['num_frames']} frames): mae {mae_s}, PE {_ok(r['meets_pe'])}"
               f"{half_s}, "
-              f"time {'OK' if r['meets_time'] else 'MISS'} (<= {r['time_target_s']:.0f} s)"
+              f"time {_ok(r['meets_time'])} (<= {r['time_target_s']:.0f} s)"
               f"{rss_s}, textureless {flat_s}")
+
+
+def _pose_text(r: dict[str, Any]) -> str:
+    """Stored -> written pose errors of a row, or "" where the bundle has no true poses."""
+    if "pose_stored_translation_rms_mm" not in r:
+        return ""
+    return (f"t {r['pose_stored_translation_rms_mm']:.4f} -> "
+            f"{r['pose_refined_translation_rms_mm']:.4f} mm, "
+            f"R {r['pose_stored_rotation_rms_deg']:.4f} -> "
+            f"{r['pose_refined_rotation_rms_deg']:.4f} deg, "
+            f"scale {r['pose_stored_baseline_scale_pct']:+.2f} -> "
+            f"{r['pose_refined_baseline_scale_pct']:+.2f} %")
+
+
+def _print_bias_level_poses(rows: list[dict[str, Any]]) -> None:
+    """Print each row's bias, depth level and pose errors."""
     print("\nbias, level and poses: classic mean signed error (mm); level (the median "
           "depth / truth ratio, %) and the MAE with it divided out (mm), Z_avg's beside; "
           "relative-pose errors of the stored -> written poses: translation RMS mm, "
           "rotation RMS deg, baseline scale %")
     for r in rows:
-        pose = ""
-        if "pose_stored_translation_rms_mm" in r:
-            pose = (f"t {r['pose_stored_translation_rms_mm']:.4f} -> "
-                    f"{r['pose_refined_translation_rms_mm']:.4f} mm, "
-                    f"R {r['pose_stored_rotation_rms_deg']:.4f} -> "
-                    f"{r['pose_refined_rotation_rms_deg']:.4f} deg, "
-                    f"scale {r['pose_stored_baseline_scale_pct']:+.2f} -> "
-                    f"{r['pose_refined_baseline_scale_pct']:+.2f} %")
         level = ""
         if r.get("classic_gt_level_pct") is not None and r.get("zavg_gt_level_pct") is not None:
             level = (f"level {r['classic_gt_level_pct']:+.2f} % (Z_avg "
@@ -289,8 +353,11 @@ def main(argv=None) -> int:
                      f"{r['classic_gt_mae_mm_level_aligned']:.3f} mm (Z_avg "
                      f"{r['zavg_gt_mae_mm_level_aligned']:.3f})  ")
         print(f"  {r['label']:42s} bias {r.get('classic_gt_bias_mm', np.nan):+.3f} mm "
-              f"(Z_avg {r.get('zavg_gt_bias_mm', np.nan):+.3f})  {level}{pose}")
-    # the same numbers as a Markdown table (docs/explicit-solver.md)
+              f"(Z_avg {r.get('zavg_gt_bias_mm', np.nan):+.3f})  {level}{_pose_text(r)}")
+
+
+def _print_markdown(rows: list[dict[str, Any]]) -> None:
+    """Print the rows as the Markdown table of docs/explicit-solver.md."""
     print("\n| bundle:variant | Z_avg GT MAE mm | classic | ratio (target) | bias mm | "
           "PE MSE Z_avg / classic / GT | textureless excess mm (<= 0.2) | "
           "time s (Z_avg s) | RSS MB |")
@@ -298,7 +365,7 @@ def main(argv=None) -> int:
     for r in rows:
         flat = r.get("textureless_excess_mm")
         mae_s = "n/a" if r["meets_mae"] is None else \
-            f"{r['mae_ratio']:.2f} (<= {r['mae_target']}) {'OK' if r['meets_mae'] else 'MISS'}"
+            f"{r['mae_ratio']:.2f} (<= {r['mae_target']}) {_ok(r['meets_mae'])}"
         print(f"| {r['label']} | {_na(r.get('zavg_gt_mae_mm'), '.3f')} | "
               f"{_na(r.get('classic_gt_mae_mm'), '.3f')} | {mae_s} | "
               f"{_na(r.get('classic_gt_bias_mm'), '+.2f')} | "
@@ -306,22 +373,69 @@ def main(argv=None) -> int:
               f"{r['classic_pe_mse']:.2f} / {_na(r.get('gt_pe_mse'), '.2f')} | "
               f"{'n/a' if flat is None else f'{flat:+.3f}'} | {r['wall_s']:.1f} "
               f"({r['zavg_s']:.2f}) | {r['rss_mb']:.0f} |")
-    table = []
-    if args.table:
-        print("\nscaling (first scene): frames x resolution -> classic wall s (Z_avg s)")
-        scene = args.scenes.split(",")[0]
-        for sc in [int(s) for s in args.table_scales.split(",")]:
-            bp = row_paths[0] if (args.bundles or sc == args.scale) else _ensure_bundle(
-                work, scene, args.frames, sc, args.seed)
-            for nf in (8, 15, "all"):
-                run = _run_child(bp, work / f"table_{sc}_{nf}.npz", overrides, nf, args.threads)
-                table.append({"scale": sc, "frames": nf, "wall_s": run["wall_s"],
-                              "zavg_s": run["zavg_s"], "rss_mb": run["rss_mb"]})
-                print(f"  scale {sc} ({1920 // sc}x{1440 // sc}) frames {nf!s:>4}: "
-                      f"{run['wall_s']:7.2f} s ({run['zavg_s']:.2f}), RSS {run['rss_mb']:.0f} MB")
+
+
+def _scaling_table(args: argparse.Namespace, setup: _Setup,
+                   first_bundle: Path) -> list[dict[str, Any]]:
+    """Time 8, 15 and all frames at each ``--table-scales`` scale; print and return them.
+
+    Given bundles cannot be re-rendered at another scale, so then the first one is
+    timed at every scale; otherwise the first scene is synthesised at each.
+    """
+    print("\nscaling (first scene): frames x resolution -> classic wall s (Z_avg s)")
+    scene = args.scenes.split(",")[0]
+    table: list[dict[str, Any]] = []
+    for sc in [int(s) for s in args.table_scales.split(",")]:
+        bp = first_bundle if (args.bundles or sc == args.scale) else _ensure_bundle(
+            setup.work, scene, args.frames, sc, args.seed)
+        for nf in (8, 15, "all"):
+            run = _run_child(bp, setup.work / f"table_{sc}_{nf}.npz", setup.overrides, nf,
+                             setup.threads)
+            table.append({"scale": sc, "frames": nf, "wall_s": run["wall_s"],
+                          "zavg_s": run["zavg_s"], "rss_mb": run["rss_mb"]})
+            print(f"  scale {sc} ({1920 // sc}x{1440 // sc}) frames {nf!s:>4}: "
+                  f"{run['wall_s']:7.2f} s ({run['zavg_s']:.2f}), RSS {run['rss_mb']:.0f} MB")
+    return table
+
+
+def main(argv=None) -> int:
+    """``hndr bench classic``: run, evaluate and tabulate every bundle x variant.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command line without the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0; bad options exit through SystemExit.
+    """
+    if argv and argv[0] == "--_child":
+        return _child(*argv[1:6])
+    args = _parse_args(argv)
+    gt_range = _checked_gt_range(args.gt_range)
+    work = Path(args.work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    overrides = json.loads(Path(args.config).read_text()) if args.config else {}
+    setup = _Setup(work=work, overrides=overrides, threads=args.threads, gt_range=gt_range)
+    bundles = _prepare_bundles(args, work)
+    variants = _parse_variants(args.variants)
+    pairs = [(bp, variant) for bp in bundles for variant in variants]
+    rows = [_run_variant(bp, variant, setup) for bp, variant in pairs]
+    for r, (bp, _) in zip(rows, pairs):
+        _add_setting(r, bp)
+    for r in rows:
+        r["label"] = f"{r['bundle']}:{r['variant']}"
+        _judge_targets(r)
+    _print_summary(rows)
+    _print_verdicts(rows)
+    _print_bias_level_poses(rows)
+    _print_markdown(rows)
+    table = _scaling_table(args, setup, pairs[0][0]) if args.table else []
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "table": table}, indent=1,
-                                              default=str))
+        with atomic_open(args.json) as f:
+            f.write(json.dumps({"rows": rows, "table": table}, indent=1, default=str))
     return 0
 
 

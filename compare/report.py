@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import html
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -547,152 +548,249 @@ def uncertainty_section(figs_dir: Path, bundle: str, depth: np.ndarray, sigma: n
     return parts, figs
 
 
+@dataclass
+class _Section:
+    """HTML parts and figures (paths relative to DIR) of one bundle, in page order."""
+
+    figs_dir: Path
+    bundle: str
+    parts: list[str]
+    figs: list[str] = field(default_factory=list)
+
+    def add(self, name: str, fn, *args, caption: str) -> None:
+        """Draw ``fn(path, *args)`` as ``figures/BUNDLE_NAME.png``; a figure function
+        that returns ``None`` had nothing to draw and leaves no trace on the page."""
+        rel = f"figures/{self.bundle}_{name}.png"
+        if fn(self.figs_dir / f"{self.bundle}_{name}.png", *args) is not None:
+            self.figs.append(rel)
+            self.parts.append(_figure(rel, caption))
+
+    def to_html(self) -> str:
+        return "\n".join(self.parts)
+
+
+@dataclass
+class _Maps:
+    """The reference view of a bundle and the saved maps of each method that finished."""
+
+    image: np.ndarray
+    K: np.ndarray
+    gt: np.ndarray | None
+    depths: dict[str, np.ndarray] = field(default_factory=dict)
+    confs: dict[str, np.ndarray] = field(default_factory=dict)
+    sigmas: dict[str, np.ndarray] = field(default_factory=dict)
+
+
 def bundle_section(out_dir: Path, results: dict, bundle: str, methods: list[str]) -> tuple[str, list[str]]:
     """Figures and HTML of one bundle; returns (html, figure paths relative to DIR)."""
-    from hndr_classic.bundle import load_bundle
-    from hndr_classic.result import load_depth_file
-    from hndr_classic.bundle.npz import NpzReader
-    from hndr_classic.viz import CONF_CMAP, ERROR_CMAP, depth_normals
-
     info = results["bundles"][bundle]
-    figs_dir = out_dir / "figures"
-    figs: list[str] = []
-    parts = [f'<section id="bundle-{html.escape(bundle)}"><h2>Scene: {html.escape(bundle)}</h2>',
-             f'<p class="note">{info["num_frames"]} frames, image {info["image_shape"][1]}×'
-             f'{info["image_shape"][0]} px, max baseline {info["max_baseline_mm"]:.2f} mm'
-             f'{", with ground truth" if info["has_gt"] else ", no ground truth"}.</p>']
-    with load_bundle(info["path"], warn=False) as b:
-        image = b.image(0)
-        K = b.K[0]
-        gt = b.gt_depth
-    from hndr_classic.result import load_depth_std
+    sec = _Section(out_dir / "figures", bundle, _scene_header(bundle, info))
+    maps = _load_maps(out_dir, results, bundle, methods)
+    if not maps.depths:
+        sec.parts.append('<p class="missing">No method finished on this bundle.</p></section>')
+        return sec.to_html(), sec.figs
+    _depth_figures(sec, maps)
+    _confidence_figure(sec, maps)
+    valid = _evaluation_pixels(results, bundle, maps)
+    pair = solver_pair(list(maps.depths))
+    diffs = _difference_maps(maps, pair)
+    _differences_figure(sec, diffs, valid, maps.image.shape)
+    _error_histograms(sec, maps, valid)
+    _uncertainty_sections(sec, results, maps)
+    _disagreement_section(sec, results, maps, pair, diffs, valid)
+    sec.parts.append(_config_details(results, bundle, methods))
+    sec.parts.append("</section>")
+    return sec.to_html(), sec.figs
 
-    depths, confs, sigmas = {}, {}, {}
+
+def _scene_header(bundle: str, info: dict) -> list[str]:
+    """The section's opening tag, title and one-line description of the bundle."""
+    return [f'<section id="bundle-{html.escape(bundle)}"><h2>Scene: {html.escape(bundle)}</h2>',
+            f'<p class="note">{info["num_frames"]} frames, image {info["image_shape"][1]}×'
+            f'{info["image_shape"][0]} px, max baseline {info["max_baseline_mm"]:.2f} mm'
+            f'{", with ground truth" if info["has_gt"] else ", no ground truth"}.</p>']
+
+
+def _load_maps(out_dir: Path, results: dict, bundle: str, methods: list[str]) -> _Maps:
+    """Reference image, intrinsics and truth of ``bundle``, plus depth, confidence
+    and (where saved) ``depth_std`` of every method whose main run succeeded."""
+    from hndr_classic.bundle import load_bundle
+    from hndr_classic.bundle.npz import NpzReader
+    from hndr_classic.result import load_depth_file, load_depth_std
+
+    with load_bundle(results["bundles"][bundle]["path"], warn=False) as b:
+        maps = _Maps(b.image(0), b.K[0], b.gt_depth)
     for m in methods:
         rec = main_record(results, bundle, m)
         if rec is None or rec.get("status") != OK:
             continue
         npz = out_dir / rec["depth_path"]
-        depths[m] = load_depth_file(npz)
+        maps.depths[m] = load_depth_file(npz)
         with NpzReader(npz) as r:
-            confs[m] = r.array("confidence")
-        std = load_depth_std(npz, depths[m].shape)
+            maps.confs[m] = r.array("confidence")
+        std = load_depth_std(npz, maps.depths[m].shape)
         if std is not None:
-            sigmas[m] = std
-    if not depths:
-        parts.append('<p class="missing">No method finished on this bundle.</p></section>')
-        return "\n".join(parts), figs
+            maps.sigmas[m] = std
+    return maps
 
-    def add(name, fn, *args, caption):
-        rel = f"figures/{bundle}_{name}.png"
-        if fn(figs_dir / f"{bundle}_{name}.png", *args) is not None:
-            figs.append(rel)
-            parts.append(_figure(rel, caption))
 
+def _depth_figures(sec: _Section, maps: _Maps) -> None:
+    """Every depth map (the truth first) in one colour scale, then their normals."""
+    from hndr_classic.viz import depth_normals
+
+    gt, depths, image = maps.gt, maps.depths, maps.image
     shown = dict(depths)
     if gt is not None:
         shown = {"gt": gt, **depths}
+    # The truth, else Z_avg, sets the scale, so that it does not depend on the solvers.
     base = gt if gt is not None else depths.get("zavg", next(iter(depths.values())))
     finite = base[np.isfinite(base)]
     vrange = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99)))
-    parts.append("<h3>Depth</h3>")
-    add("depth", fig_depths, image, shown, vrange,
-        caption="Reference image and depth of every method in one shared colour scale "
-                f"({vrange[0]:.3f}–{vrange[1]:.3f} m).")
-    parts.append("<h3>Surface normals</h3>")
-    add("normals", fig_normals, {m: depth_normals(d, K) for m, d in shown.items()},
-        image.shape, caption="Normals from each depth map's 3-D points; they make "
-                             "mm–cm scale structure visible.")
-    conf_maps = {_label(m): c for m, c in confs.items() if m != "zavg"} or \
-        {_label(m): c for m, c in confs.items()}
-    parts.append("<h3>Confidence</h3>")
-    add("confidence", fig_maps, conf_maps, image.shape, CONF_CMAP, (0.0, 1.0),
-        "confidence [0–1]", caption="Confidence maps of the solvers (Z_avg: reprojection "
-                                    "coverage, shown only when no solver ran).")
-    # Every statistic uses the pixels of the ground-truth metrics (tables agree with the
-    # figures); without ground truth, everything but the same image border.
+    sec.parts.append("<h3>Depth</h3>")
+    sec.add("depth", fig_depths, image, shown, vrange,
+            caption="Reference image and depth of every method in one shared colour scale "
+                    f"({vrange[0]:.3f}–{vrange[1]:.3f} m).")
+    sec.parts.append("<h3>Surface normals</h3>")
+    sec.add("normals", fig_normals, {m: depth_normals(d, maps.K) for m, d in shown.items()},
+            image.shape, caption="Normals from each depth map's 3-D points; they make "
+                                 "mm–cm scale structure visible.")
+
+
+def _confidence_figure(sec: _Section, maps: _Maps) -> None:
+    """The solvers' confidence maps."""
+    from hndr_classic.viz import CONF_CMAP
+
+    # Z_avg's map is reprojection coverage, not a solver's confidence: shown only alone.
+    conf_maps = {_label(m): c for m, c in maps.confs.items() if m != "zavg"} or \
+        {_label(m): c for m, c in maps.confs.items()}
+    sec.parts.append("<h3>Confidence</h3>")
+    sec.add("confidence", fig_maps, conf_maps, maps.image.shape, CONF_CMAP, (0.0, 1.0),
+            "confidence [0–1]", caption="Confidence maps of the solvers (Z_avg: reprojection "
+                                        "coverage, shown only when no solver ran).")
+
+
+def _evaluation_pixels(results: dict, bundle: str, maps: _Maps) -> np.ndarray:
+    """The pixels every statistic of the section uses.
+
+    Those of the ground-truth metrics, so that the tables agree with the figures;
+    without ground truth, everything but the same image border.
+    """
     from hndr_classic.metrics import GT_BORDER_PX, evaluation_mask
 
-    if gt is not None:
-        valid = evaluation_mask(gt, *gt_range_m(results, bundle))
-    else:
-        valid = np.zeros(image.shape[:2], bool)
-        valid[GT_BORDER_PX:-GT_BORDER_PX, GT_BORDER_PX:-GT_BORDER_PX] = True
-    # Differences in mm.
-    pair = solver_pair(list(depths))
+    if maps.gt is not None:
+        return evaluation_mask(maps.gt, *gt_range_m(results, bundle))
+    valid = np.zeros(maps.image.shape[:2], bool)
+    valid[GT_BORDER_PX:-GT_BORDER_PX, GT_BORDER_PX:-GT_BORDER_PX] = True
+    return valid
+
+
+def _difference_maps(maps: _Maps, pair: tuple[str, str] | None) -> dict[str, np.ndarray]:
+    """Absolute depth differences in mm: the solver pair's, and each method's to the truth."""
     diffs = {}
     if pair:
-        diffs[f"|{pair[0]} - {pair[1]}|"] = np.abs(depths[pair[0]] - depths[pair[1]]) * 1000
-    if gt is not None:
-        for m, d in depths.items():
-            diffs[f"|{m} - gt|"] = np.abs(d - gt) * 1000
-    if diffs:
-        allv = np.concatenate([v[valid & np.isfinite(v)].ravel() for v in diffs.values()])
-        # Edge errors are 10-100x the interior ones: a 95th-percentile scale keeps the
-        # interior visible (brighter values saturate, marked by the colour bar's arrow).
-        vmax = float(np.percentile(allv, 95)) if allv.size else 1.0
-        parts.append("<h3>Absolute differences</h3>")
-        add("differences", fig_maps, diffs, image.shape, ERROR_CMAP, (0.0, max(vmax, 1e-3)),
+        diffs[f"|{pair[0]} - {pair[1]}|"] = np.abs(maps.depths[pair[0]] - maps.depths[pair[1]]) * 1000
+    if maps.gt is not None:
+        for m, d in maps.depths.items():
+            diffs[f"|{m} - gt|"] = np.abs(d - maps.gt) * 1000
+    return diffs
+
+
+def _differences_figure(sec: _Section, diffs: dict[str, np.ndarray], valid: np.ndarray, shape) -> None:
+    """All difference maps in one colour scale (nothing when there are none)."""
+    from hndr_classic.viz import ERROR_CMAP
+
+    if not diffs:
+        return
+    allv = np.concatenate([v[valid & np.isfinite(v)].ravel() for v in diffs.values()])
+    # Edge errors are 10-100x the interior ones: a 95th-percentile scale keeps the
+    # interior visible (brighter values saturate, marked by the colour bar's arrow).
+    vmax = float(np.percentile(allv, 95)) if allv.size else 1.0
+    sec.parts.append("<h3>Absolute differences</h3>")
+    sec.add("differences", fig_maps, diffs, shape, ERROR_CMAP, (0.0, max(vmax, 1e-3)),
             "|Δz| [mm] (shared scale)", "{}", "max",
             caption="Absolute depth differences between the two solvers and against the "
                     f"truth, one scale 0–{vmax:.1f} mm (95th percentile; above saturates).")
-    # Histograms.
-    if gt is not None:
-        errs = {m: ((d - gt) * 1000)[valid] for m, d in depths.items()}
-        parts.append("<h3>Error histograms</h3>")
-        add("histograms", fig_histograms, errs, "signed depth error z - z_gt [mm]",
+
+
+def _error_histograms(sec: _Section, maps: _Maps, valid: np.ndarray) -> None:
+    """Signed errors against the truth; without it, each solver's change to Z_avg."""
+    depths = maps.depths
+    if maps.gt is not None:
+        _gt_error_figures(sec, depths, maps.gt, valid)
+    elif "zavg" in depths and len(depths) > 1:
+        errs = {m: ((d - depths["zavg"]) * 1000)[valid] for m, d in depths.items()
+                if m != "zavg"}
+        sec.parts.append("<h3>Change to Z_avg</h3>")
+        sec.add("histograms", fig_histograms, errs, "z - z_avg [mm]",
+                "refinement relative to Z_avg (no ground truth)",
+                caption="Histograms of each solver's change to the LiDAR baseline.")
+
+
+def _gt_error_figures(sec: _Section, depths: dict[str, np.ndarray], gt: np.ndarray,
+                      valid: np.ndarray) -> None:
+    """Histograms of the signed error, and its profile across the true depth edges."""
+    from hndr_classic.metrics import edge_side_profile
+
+    errs = {m: ((d - gt) * 1000)[valid] for m, d in depths.items()}
+    sec.parts.append("<h3>Error histograms</h3>")
+    sec.add("histograms", fig_histograms, errs, "signed depth error z - z_gt [mm]",
             "error against ground truth",
             caption="Histograms of the signed depth error over the pixels of the "
                     "ground-truth metrics; values beyond the axis are counted in the end bins.")
-        from hndr_classic.metrics import edge_side_profile
-
-        profiles = {m: edge_side_profile(d, gt, valid) for m, d in depths.items()}
-        if _has_edge_pixels(profiles):
-            parts.append("<h3>Across depth edges</h3>")
-        add("edge_profile", fig_edge_profile, profiles,
+    profiles = {m: edge_side_profile(d, gt, valid) for m, d in depths.items()}
+    # The heading and the figure share one emptiness test (the figure returns None).
+    if _has_edge_pixels(profiles):
+        sec.parts.append("<h3>Across depth edges</h3>")
+    sec.add("edge_profile", fig_edge_profile, profiles,
             caption="Mean signed error by distance from the true depth edges (jumps of "
                     "over 5 % between neighbours), each side separately. A window that "
                     "reaches across an edge pulls background pixels to the foreground "
                     "(negative on the left, \"foreground fattening\"); the blurred phone "
                     "depth errs on both sides alike.")
-    elif "zavg" in depths and len(depths) > 1:
-        errs = {m: ((d - depths["zavg"]) * 1000)[valid] for m, d in depths.items()
-                if m != "zavg"}
-        parts.append("<h3>Change to Z_avg</h3>")
-        add("histograms", fig_histograms, errs, "z - z_avg [mm]",
-            "refinement relative to Z_avg (no ground truth)",
-            caption="Histograms of each solver's change to the LiDAR baseline.")
-    # Error bars, where a method gave them and the truth can check them.
-    if gt is not None:
-        for m, sig in sigmas.items():
-            p_, f_ = uncertainty_section(figs_dir, bundle, depths[m], sig, gt, m,
-                                         gt_range_m(results, bundle))
-            parts.extend(p_)
-            figs.extend(f_)
-    # Where they disagree.
+
+
+def _uncertainty_sections(sec: _Section, results: dict, maps: _Maps) -> None:
+    """One uncertainty section per method that gave error bars.
+
+    Only with ground truth: without it nothing can check them.
+    """
+    if maps.gt is None:
+        return
+    for m, sig in maps.sigmas.items():
+        p_, f_ = uncertainty_section(sec.figs_dir, sec.bundle, maps.depths[m], sig, maps.gt, m,
+                                     gt_range_m(results, sec.bundle))
+        sec.parts.extend(p_)
+        sec.figs.extend(f_)
+
+
+def _disagreement_section(sec: _Section, results: dict, maps: _Maps, pair: tuple[str, str] | None,
+                          diffs: dict[str, np.ndarray], valid: np.ndarray) -> None:
+    """Where the methods disagree: the region masks, the findings and the region table.
+
+    The region statistics are also kept in ``results["_region_stats"][bundle]``.
+    """
+    gt, depths, image = maps.gt, maps.depths, maps.image
     textured = texture_mask(image)
     edge_src = "ground truth" if gt is not None else "Z_avg" if "zavg" in depths else pair[0] if pair else next(iter(depths))
     edge_depth = gt if gt is not None else depths.get("zavg", next(iter(depths.values())))
     near = depth_edge_mask(edge_depth)
-    parts.append("<h3>Where the methods disagree</h3>")
-    add("regions", fig_regions, image, textured, near, edge_src,
-        caption=f"Region definitions: textured = reference-image gradient ≥ "
-                f"{TEXTURE_THRESHOLD:g} grey levels/px; near edges = within "
-                f"{edge_radius_px(image.shape)} px of a depth jump > {100 * EDGE_REL_JUMP:g}% "
-                f"in the {edge_src}.")
+    sec.parts.append("<h3>Where the methods disagree</h3>")
+    sec.add("regions", fig_regions, image, textured, near, edge_src,
+            caption=f"Region definitions: textured = reference-image gradient ≥ "
+                    f"{TEXTURE_THRESHOLD:g} grey levels/px; near edges = within "
+                    f"{edge_radius_px(image.shape)} px of a depth jump > {100 * EDGE_REL_JUMP:g}% "
+                    f"in the {edge_src}.")
     regions = {"textured": textured & valid, "textureless": ~textured & valid,
                "near edges": near & valid, "away from edges": ~near & valid}
-    if diffs:
-        stats = region_stats(diffs, regions)
-        if pair:
-            parts.append("<ul class='findings'>" + "".join(
-                f"<li>{html.escape(s)}</li>" for s in disagreement_sentences(
-                    stats, pair, gt is not None)) + "</ul>")
-        parts.append(_stats_table(stats))
-        results.setdefault("_region_stats", {})[bundle] = stats
-    parts.append(_config_details(results, bundle, methods))
-    parts.append("</section>")
-    return "\n".join(parts), figs
+    if not diffs:
+        return
+    stats = region_stats(diffs, regions)
+    if pair:
+        sec.parts.append("<ul class='findings'>" + "".join(
+            f"<li>{html.escape(s)}</li>" for s in disagreement_sentences(
+                stats, pair, gt is not None)) + "</ul>")
+    sec.parts.append(_stats_table(stats))
+    results.setdefault("_region_stats", {})[sec.bundle] = stats
 
 
 def _config_details(results: dict, bundle: str, methods: list[str]) -> str:

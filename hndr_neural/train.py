@@ -563,6 +563,209 @@ def shiftable_window_weights(patch_a: torch.Tensor, patch_b: torch.Tensor,
         return w * m[best] / mass.gather(1, best[:, None])
 
 
+@dataclass
+class _StepLines:
+    """The rolling-shutter model of one step: the line-time coefficients (3,) and
+    the query's and the reference's velocities (6,)
+    (:class:`hndr_neural.rolling.RollingData`)."""
+
+    coef: torch.Tensor
+    nu_q: torch.Tensor
+    nu_r: torch.Tensor
+
+
+@dataclass
+class _StepCameras:
+    """The two cameras of one step: intrinsics, relative poses, line velocities.
+
+    ``K_up`` unprojects the refined reference point and ``K_down`` projects it into
+    the query (``train.refined_intrinsics``); ``lines`` is ``None`` without the
+    rolling model.
+    """
+
+    K_q: torch.Tensor
+    K_r: torch.Tensor
+    K_up: torch.Tensor
+    K_down: torch.Tensor
+    T_qry_from_ref: torch.Tensor
+    T_ref_from_qry: torch.Tensor
+    lines: _StepLines | None
+
+
+@dataclass
+class _ReferenceSamples:
+    """A step's samples carried from the query pixel to the reference camera.
+
+    All (M,) or (M, ...) tensors: the query pixel ``u, v`` and its phone depth
+    ``z_q``; the point in the reference camera ``points_r`` (M, 3), its pixel
+    ``u_r, v_r``, depth ``z_r`` and line time ``tau_r`` (rolling model only); the
+    reference patch (M, K*K, 3) with its validity; the zero-padded window shared
+    with the confidence patch (``train.out_of_bounds = "zero"`` only); the rays of
+    ``train.offset_direction = "ray"``; and the MLP's inputs (M, 3) and colour (M, 3).
+    """
+
+    u: torch.Tensor
+    v: torch.Tensor
+    z_q: torch.Tensor
+    points_r: torch.Tensor
+    u_r: torch.Tensor
+    v_r: torch.Tensor
+    z_r: torch.Tensor
+    tau_r: torch.Tensor | None
+    patch_r: torch.Tensor
+    valid_r: torch.Tensor
+    window_r: PatchWindow | None
+    rays: torch.Tensor | None
+    inputs: torch.Tensor
+    rgb: torch.Tensor
+
+
+def _step_cameras(model: DepthModel, data: FrameData, row: int,
+                  cfg: NeuralConfig) -> _StepCameras:
+    """:class:`_StepCameras` of query row ``row`` and the reference."""
+    t = cfg.train
+    K_q, K_r = data.K[row], data.K[0]
+    # The refined point's round trip: the code unprojects the reference pixel with
+    # the query's K and projects into the query with the reference's K.
+    K_up, K_down = (K_q, K_r) if t.refined_intrinsics == "code" else (K_r, K_q)
+    T_qr, T_rq = relative_poses(model, data, row)
+    lines = None
+    if t.rolling_shutter:
+        rs = data.rolling
+        if rs is None:
+            raise ConfigError("train.rolling_shutter: the frame data has no rolling-shutter "
+                              "velocities (hndr_neural.rolling.rolling_data)")
+        lines = _StepLines(rs.coef, rs.velocities[row], rs.velocities[0])
+    return _StepCameras(K_q, K_r, K_up, K_down, T_qr, T_rq, lines)
+
+
+def _reference_samples(data: FrameData, row: int, cfg: NeuralConfig, cams: _StepCameras,
+                       u: torch.Tensor, v: torch.Tensor, jitter: torch.Tensor,
+                       win_offsets: torch.Tensor) -> _ReferenceSamples:
+    """The backward projection: query pixels at their phone depth into the reference.
+
+    ``u, v``: (M,) query pixels; ``jitter``: (2, M) offsets added to the MLP's
+    reference coordinates (``train.jitter_px``).
+    """
+    t = cfg.train
+    K = t.patch_size
+    lines = cams.lines
+    img_q, img_r = data.images[row], data.images[0]
+    ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
+    z_q, _ = bilinear_sample(data.depths[row], data.depth_shape, ud, vd)
+    if t.lidar_init == "constant_1m":   # the paper's no-LiDAR ablation
+        z_q = torch.ones_like(z_q)
+    points_q = unproject(u, v, z_q, cams.K_q)
+    tau_r = None
+    if lines is not None:   # from the query pixel's line camera to the stored one
+        points_q = line_to_stored(points_q, line_time(u, v, lines.coef), lines.nu_q)
+    points_r = transform_points(cams.T_ref_from_qry, points_q)
+    if lines is not None:   # onto the reference line it lands on (implicit)
+        u_r, v_r, points_r, tau_r = project_rolling(points_r, cams.K_r, lines.nu_r,
+                                                    lines.coef)
+    else:
+        u_r, v_r = project(points_r, cams.K_r)
+    window_r = None
+    if t.out_of_bounds == "zero":   # shared by the reference patch and the confidence patch
+        window_r = zero_padded_window(u_r, v_r, data.shape, K, win_offsets)
+        patch_r, valid_r = sample_patches_zero_padded(img_r, data.shape, u_r, v_r, K,
+                                                      window=window_r)
+    else:
+        patch_r, valid_r = sample_patches_window(img_r, data.shape, u_r, v_r, K, win_offsets)
+    rays = ray_directions(u_r, v_r, cams.K_up) if t.offset_direction == "ray" else None
+    if cfg.model.rgb_source == "query":
+        rgb, _ = bilinear_sample(img_q, data.shape, u, v)
+    else:
+        rgb = patch_r[:, (K * K) // 2]
+    un, vn = normalise_pixels(u_r + jitter[0], v_r + jitter[1], data.shape,
+                              cfg.model.coord_norm)
+    inputs = torch.stack([un, vn, points_r[:, 2]], dim=-1)
+    return _ReferenceSamples(u, v, z_q, points_r, u_r, v_r, points_r[:, 2], tau_r,
+                             patch_r, valid_r, window_r, rays, inputs, rgb / 255.0)
+
+
+def _refined_points_in_query(model: DepthModel, cfg: NeuralConfig, cams: _StepCameras,
+                             ref: _ReferenceSamples, bands: torch.Tensor | None,
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The forward projection: the MLP's depth at the reference pixel into the query.
+
+    Returns
+    -------
+    u_f, v_f : (M,) tensors
+        Query pixels.
+    points_fq : (M, 3) tensor
+        The refined points in the query camera.
+    """
+    t = cfg.train
+    dz = model.mlp(ref.inputs, ref.rgb if cfg.model.use_rgb else None, bands)
+    if cfg.model.use_offsets:
+        conf = model.confidence_at(ref.u_r, ref.v_r, ref.window_r)
+        z_new = torch.clamp(ref.z_r + conf * dz, min=t.min_depth)
+    else:   # the paper's "direct depth" ablation
+        z_new = torch.clamp(dz, min=t.min_depth)
+    if ref.rays is not None:
+        points_f = ref.rays * z_new[:, None]
+    else:
+        points_f = torch.cat([ref.points_r[:, :2], z_new[:, None]], dim=-1)
+    lines = cams.lines
+    if lines is not None:
+        assert ref.tau_r is not None   # the rolling backward projection sets it
+        points_f = line_to_stored(points_f, ref.tau_r, lines.nu_r)
+    points_fq = transform_points(cams.T_qry_from_ref, points_f)
+    if lines is not None:
+        u_f, v_f, points_fq, _ = project_rolling(points_fq, cams.K_down, lines.nu_q,
+                                                 lines.coef)
+    else:
+        u_f, v_f = project(points_fq, cams.K_down)
+    return u_f, v_f, points_fq
+
+
+def _valid_samples(cfg: NeuralConfig, ref: _ReferenceSamples, valid_f: torch.Tensor,
+                   points_fq: torch.Tensor) -> torch.Tensor:
+    """(M,) bool: the samples that count in the step's loss."""
+    t = cfg.train
+    if t.out_of_bounds == "zero":
+        # The code keeps every sample; only non-finite ones (a point at z = 0) are
+        # left out, which the code would turn into NaN.
+        return (ref.valid_r & valid_f & torch.isfinite(ref.z_q)
+                & torch.isfinite(ref.z_r))
+    return (ref.valid_r & valid_f & (ref.z_r > t.min_depth)
+            & (points_fq[:, 2] > 0) & torch.isfinite(ref.z_q))
+
+
+def _step_loss(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
+               ref: _ReferenceSamples, patch_f: torch.Tensor, points_fq: torch.Tensor,
+               valid: torch.Tensor, n_valid: int, weights: torch.Tensor,
+               alpha_map: torch.Tensor | None) -> StepResult:
+    """Photometric + LiDAR (+ pose prior) loss of a step's ``valid`` samples
+    (``n_valid`` of them)."""
+    t = cfg.train
+    if t.support == "adaptive":
+        weights = adaptive_support_weights(ref.patch_r, weights, t.support_colour_scale)
+    if t.windows == "shiftable":
+        weights = shiftable_window_weights(patch_f.detach(), ref.patch_r, weights,
+                                           shiftable_window_masks(t.patch_size).to(valid.device))
+    # Weighted squared colour difference, mean over RGB, in [0, 1] units.
+    photo_each = weighted_patch_ssd(patch_f, ref.patch_r, weights) * (1.0 / (3 * 255.0**2))
+    # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a
+    # degenerate one (a point behind the camera) cannot put NaN into the weights.
+    zero = photo_each.new_zeros(())
+    photo = torch.where(valid, photo_each, zero).sum() / n_valid
+    photo_loss = (robust_patch_mean(photo_each, valid, t.robust_scale, n_valid)
+                  if t.robust == "cauchy" else photo)
+    sq = (points_fq[:, 2] - ref.z_q).square()
+    lidar = torch.where(valid, sq, zero).sum() / n_valid
+    if alpha_map is None:
+        loss = photo_loss + t.alpha * lidar
+    else:
+        a_s, _ = bilinear_sample(alpha_map, data.shape, ref.u_r.detach(), ref.v_r.detach())
+        loss = photo_loss + torch.where(valid, a_s * sq, zero).sum() / n_valid
+    if model.pose_delta is not None:
+        s_pix = t.pose_noise_px / 255.0
+        loss = loss + model.pose_prior(row) * (2.0 * s_pix**2 / (3.0 * t.num_samples))
+    return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
+
+
 def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfig,
                   gen: torch.Generator, weights: torch.Tensor,
                   win_offsets: torch.Tensor, bands: torch.Tensor | None = None,
@@ -597,115 +800,25 @@ def training_step(model: DepthModel, data: FrameData, row: int, cfg: NeuralConfi
         unweighted mean squared depth difference (the loss log's column).
     """
     t = cfg.train
-    dev = data.images.device
-    dtype = data.K.dtype
-    H, W = data.shape
-    M = t.num_samples
-    m = cfg.patch_margin
-    u, v, jitter = sample_centres(gen, M, data.shape, m, t.sample_region, t.jitter_px)
+    dev, dtype = data.images.device, data.K.dtype
+    u, v, jitter = sample_centres(gen, t.num_samples, data.shape, cfg.patch_margin,
+                                  t.sample_region, t.jitter_px)
     u, v, jitter = u.to(dev, dtype), v.to(dev, dtype), jitter.to(dev, dtype)
-    zero_pad = t.out_of_bounds == "zero"
-    sampler = sample_patches_zero_padded if zero_pad else sample_patches_window
-
-    K_q, K_r = data.K[row], data.K[0]
-    # The refined point's round trip: the code unprojects the reference pixel with
-    # the query's K and projects into the query with the reference's K.
-    K_up, K_down = (K_q, K_r) if t.refined_intrinsics == "code" else (K_r, K_q)
-    img_q, img_r = data.images[row], data.images[0]
-    T_qr, T_rq = relative_poses(model, data, row)
-    refine = model.pose_delta is not None
-    rs = None
-    if t.rolling_shutter:
-        rs = data.rolling
-        if rs is None:
-            raise ConfigError("train.rolling_shutter: the frame data has no rolling-shutter "
-                              "velocities (hndr_neural.rolling.rolling_data)")
-        nu_q, nu_r = rs.velocities[row], rs.velocities[0]
+    cams = _step_cameras(model, data, row, cfg)
     # Without pose refinement nothing before the MLP depends on a parameter.
-    with (nullcontext() if refine else torch.no_grad()):
-        ud, vd = image_to_depth_grid(u, v, data.shape, data.depth_shape)
-        z_q, _ = bilinear_sample(data.depths[row], data.depth_shape, ud, vd)
-        if t.lidar_init == "constant_1m":   # the paper's no-LiDAR ablation
-            z_q = torch.ones_like(z_q)
-        points_q = unproject(u, v, z_q, K_q)
-        if rs is not None:   # from the query pixel's line camera to the stored one
-            points_q = line_to_stored(points_q, line_time(u, v, rs.coef), nu_q)
-        points_r = transform_points(T_rq, points_q)
-        if rs is not None:   # onto the reference line it lands on (implicit)
-            u_r, v_r, points_r, tau_r = project_rolling(points_r, K_r, nu_r, rs.coef)
-        else:
-            u_r, v_r = project(points_r, K_r)
-        z_r = points_r[:, 2]
-        K = t.patch_size
-        window_r = None
-        if zero_pad:   # shared by the reference patch and the confidence patch
-            window_r = zero_padded_window(u_r, v_r, data.shape, K, win_offsets)
-            patch_r, valid_r = sample_patches_zero_padded(img_r, data.shape, u_r, v_r, K,
-                                                          window=window_r)
-        else:
-            patch_r, valid_r = sample_patches_window(img_r, data.shape, u_r, v_r, K,
-                                                     win_offsets)
-        if t.offset_direction == "ray":
-            rays = ray_directions(u_r, v_r, K_up)
-        if cfg.model.rgb_source == "query":
-            rgb, _ = bilinear_sample(img_q, data.shape, u, v)
-        else:
-            rgb = patch_r[:, (K * K) // 2]
-        rgb = rgb / 255.0
-        un, vn = normalise_pixels(u_r + jitter[0], v_r + jitter[1], data.shape,
-                                  cfg.model.coord_norm)
-        inputs = torch.stack([un, vn, z_r], dim=-1)
-    dz = model.mlp(inputs, rgb if cfg.model.use_rgb else None, bands)
-    if cfg.model.use_offsets:
-        z_new = torch.clamp(z_r + model.confidence_at(u_r, v_r, window_r) * dz, min=t.min_depth)
-    else:   # the paper's "direct depth" ablation
-        z_new = torch.clamp(dz, min=t.min_depth)
-    if t.offset_direction == "ray":
-        points_f = rays * z_new[:, None]
-    else:
-        points_f = torch.cat([points_r[:, :2], z_new[:, None]], dim=-1)
-    if rs is not None:
-        points_f = line_to_stored(points_f, tau_r, nu_r)
-    points_fq = transform_points(T_qr, points_f)
-    if rs is not None:
-        u_f, v_f, points_fq, _ = project_rolling(points_fq, K_down, nu_q, rs.coef)
-    else:
-        u_f, v_f = project(points_fq, K_down)
-    patch_f, valid_f = sampler(img_q, data.shape, u_f, v_f, K, win_offsets)
-    if zero_pad:
-        # The code keeps every sample; only non-finite ones (a point at z = 0) are
-        # left out, which the code would turn into NaN.
-        valid = valid_r & valid_f & torch.isfinite(z_q) & torch.isfinite(z_r)
-    else:
-        valid = (valid_r & valid_f & (z_r > t.min_depth)
-                 & (points_fq[:, 2] > 0) & torch.isfinite(z_q))
+    with (nullcontext() if model.pose_delta is not None else torch.no_grad()):
+        ref = _reference_samples(data, row, cfg, cams, u, v, jitter, win_offsets)
+    u_f, v_f, points_fq = _refined_points_in_query(model, cfg, cams, ref, bands)
+    sampler = (sample_patches_zero_padded if t.out_of_bounds == "zero"
+               else sample_patches_window)
+    patch_f, valid_f = sampler(data.images[row], data.shape, u_f, v_f, t.patch_size,
+                               win_offsets)
+    valid = _valid_samples(cfg, ref, valid_f, points_fq)
     n_valid = int(valid.sum())
     if n_valid == 0:
         return None
-    if t.support == "adaptive":
-        weights = adaptive_support_weights(patch_r, weights, t.support_colour_scale)
-    if t.windows == "shiftable":
-        weights = shiftable_window_weights(patch_f.detach(), patch_r, weights,
-                                           shiftable_window_masks(K).to(dev))
-    # Weighted squared colour difference, mean over RGB, in [0, 1] units.
-    photo_each = weighted_patch_ssd(patch_f, patch_r, weights) * (1.0 / (3 * 255.0**2))
-    # torch.where (not a 0/1 product): dropped samples pass no gradient at all, so a
-    # degenerate one (a point behind the camera) cannot put NaN into the weights.
-    zero = photo_each.new_zeros(())
-    photo = torch.where(valid, photo_each, zero).sum() / n_valid
-    photo_loss = (robust_patch_mean(photo_each, valid, t.robust_scale, n_valid)
-                  if t.robust == "cauchy" else photo)
-    sq = (points_fq[:, 2] - z_q).square()
-    lidar = torch.where(valid, sq, zero).sum() / n_valid
-    if alpha_map is None:
-        loss = photo_loss + t.alpha * lidar
-    else:
-        a_s, _ = bilinear_sample(alpha_map, data.shape, u_r.detach(), v_r.detach())
-        loss = photo_loss + torch.where(valid, a_s * sq, zero).sum() / n_valid
-    if refine:
-        s_pix = t.pose_noise_px / 255.0
-        loss = loss + model.pose_prior(row) * (2.0 * s_pix**2 / (3.0 * M))
-    return StepResult(loss, photo.detach(), lidar.detach(), n_valid)
+    return _step_loss(model, data, row, cfg, ref, patch_f, points_fq, valid, n_valid,
+                      weights, alpha_map)
 
 
 def robust_patch_mean(photo_each: torch.Tensor, valid: torch.Tensor,

@@ -312,7 +312,55 @@ def load_bundle(path, *, warn: bool = True) -> Bundle:
 
 
 def _load(reader: NpzReader, warn: bool) -> Bundle:
+    """Validate an opened bundle stage by stage and build its :class:`Bundle`.
+
+    The stages run in a fixed order, cheapest and most basic first, so a bundle with
+    several problems always reports the same first one.
+    """
     name = fmt_path(reader.path.name)
+    num_frames = _read_num_frames(reader, name)
+    infos = _read_infos(reader, name, num_frames)
+    bundle = Bundle(reader, num_frames, infos)
+    if not bundle.has_images:
+        # a pose-only bundle ends here: its ground-truth and capture keys are not read
+        if any(k.startswith(("depth_", "conf_")) for k in reader.keys()):
+            raise BundleError("img_0: missing, but the file has depth/conf keys")
+        return bundle
+
+    image_shape, depth_shape = _check_frame_headers(reader, name, num_frames)
+    _check_frame_sizes(num_frames, image_shape, depth_shape)
+    H, W = image_shape
+    h, w = depth_shape
+    bundle.image_shape = (H, W)
+    bundle.depth_shape = (h, w)
+    bundle.K = np.stack([portrait_intrinsics(info.intrinsics, W) for info in infos])
+    depths, confs, masked, masked_frames = _read_depths(reader, num_frames, (h, w))
+    bundle.depths = depths
+    bundle.confs = confs
+    bundle.masked_depth_pixels = masked
+    if masked and warn:
+        # warned from here, not from _read_depths: stacklevel 3 names load_bundle's caller
+        warnings.warn(
+            f"{name}: masked {masked} invalid phone-depth pixel(s) (NaN, inf, <= 0 or "
+            f"> {MAX_DEPTH_M:g} m) "
+            f"in {masked_frames} frame(s)",
+            DepthMaskedWarning,
+            stacklevel=3,
+        )
+    _load_ground_truth(reader, bundle, image_shape)
+    _load_capture_metadata(reader, bundle)
+    return bundle
+
+
+def _read_num_frames(reader: NpzReader, name: str) -> int:
+    """Read and bound ``num_frames``, the count every other key is checked against.
+
+    Raises
+    ------
+    BundleError
+        If it is missing, not a 0-d (or 1-element) integer, below 1 or above
+        :data:`MAX_FRAMES`.
+    """
     if "num_frames" not in reader:
         raise BundleError(f"num_frames: missing from {name}")
     nf = reader.array("num_frames")
@@ -323,6 +371,16 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         raise BundleError(f"num_frames: must be at least 1, got {num_frames}")
     if num_frames > MAX_FRAMES:
         raise BundleError(f"num_frames: {num_frames} exceeds the limit of {MAX_FRAMES}")
+    return num_frames
+
+
+def _read_infos(reader: NpzReader, name: str, num_frames: int) -> list[FrameInfo]:
+    """Check that ``info_0`` .. ``info_{N-1}`` and no others exist, then parse each.
+
+    Returns
+    -------
+    infos : list of N FrameInfo
+    """
     for i in range(num_frames):
         # name the first missing frame key rather than only the count mismatch
         if f"info_{i}" not in reader:
@@ -338,13 +396,24 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         if key not in reader:
             raise BundleError(f"{key}: missing from {name}")
         infos.append(parse_info(reader.pickled_object(key), key))
-    bundle = Bundle(reader, num_frames, infos)
-    if not bundle.has_images:
-        if any(k.startswith(("depth_", "conf_")) for k in reader.keys()):
-            raise BundleError("img_0: missing, but the file has depth/conf keys")
-        return bundle
+    return infos
 
-    # Images: shapes and dtypes from headers only.
+
+def _check_frame_headers(
+    reader: NpzReader, name: str, num_frames: int
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Check every frame's ``img_i``, ``depth_i`` and ``conf_i`` from the headers only.
+
+    Only the ``.npy`` headers are read, no array data: frame 0 fixes the shapes,
+    every frame must match them, and no ``img_i`` may lie beyond ``num_frames``.
+
+    Returns
+    -------
+    image_shape : (H, W)
+        Of the (H, W, 3) uint8 images.
+    depth_shape : (h, w)
+        Of the (h, w) float32 depth and uint8 confidence maps.
+    """
     hdr0 = _check_header(reader, "img_0", np.uint8, ndim=3)
     if hdr0.shape[2] != 3:
         raise BundleError(f"img_0: expected 3 colour channels, got shape {hdr0.shape}")
@@ -365,6 +434,18 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         raise BundleError(
             f"num_frames: says {num_frames} but the file also holds {extra_img[0]}"
         )
+    return image_shape, depth_shape
+
+
+def _check_frame_sizes(num_frames: int, image_shape, depth_shape) -> None:
+    """Refuse (H, W) images and (h, w) depth maps the solvers cannot use.
+
+    Raises
+    ------
+    BundleError
+        If either is smaller than 2x2, the N decoded (h, w) depth + confidence maps
+        would exceed :data:`MAX_DEPTH_STACK_BYTES`, or the aspect ratios differ.
+    """
     H, W = image_shape
     h, w = depth_shape
     if min(H, W) < 2 or min(h, w) < 2:
@@ -372,6 +453,7 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
             f"img_0/depth_0: image {image_shape} and depth {depth_shape} must be at "
             "least 2x2"
         )
+    # 5 bytes a pixel: float32 depth plus uint8 confidence, all held at once
     if num_frames * h * w * 5 > MAX_DEPTH_STACK_BYTES:
         raise BundleError(
             f"depth_0: {num_frames} depth maps of {depth_shape} exceed the limit of "
@@ -381,10 +463,29 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
         raise BundleError(
             f"depth_0: shape {depth_shape} does not share the image's aspect ratio {image_shape}"
         )
-    bundle.image_shape = (H, W)
-    bundle.depth_shape = (h, w)
-    bundle.K = np.stack([portrait_intrinsics(info.intrinsics, W) for info in infos])
 
+
+def _read_depths(
+    reader: NpzReader, num_frames: int, depth_shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Decode every depth and confidence map, one frame at a time, masking bad depth.
+
+    Returns
+    -------
+    depths : (N, h, w) float32 array
+        Metres; NaN, infinite, non-positive and implausibly far pixels set to NaN.
+    confs : (N, h, w) uint8 array
+    masked : int
+        How many depth pixels were set to NaN.
+    masked_frames : int
+        In how many frames.
+
+    Raises
+    ------
+    BundleError
+        If a frame has no valid depth pixel at all.
+    """
+    h, w = depth_shape
     depths = np.empty((num_frames, h, w), dtype=np.float32)
     confs = np.empty((num_frames, h, w), dtype=np.uint8)
     masked = 0
@@ -404,46 +505,53 @@ def _load(reader: NpzReader, warn: bool) -> Bundle:
             masked_frames += 1
         depths[i] = d
         confs[i] = reader.array(f"conf_{i}")
-    bundle.depths = depths
-    bundle.confs = confs
-    bundle.masked_depth_pixels = masked
-    if masked and warn:
-        warnings.warn(
-            f"{name}: masked {masked} invalid phone-depth pixel(s) (NaN, inf, <= 0 or "
-            f"> {MAX_DEPTH_M:g} m) "
-            f"in {masked_frames} frame(s)",
-            DepthMaskedWarning,
-            stacklevel=3,
-        )
+    return depths, confs, masked, masked_frames
 
-    # Optional ground-truth extension keys.
+
+def _load_ground_truth(reader: NpzReader, bundle: Bundle, image_shape) -> None:
+    """Optional ground-truth extension keys: ``gt_depth``, ``gt_world_to_camera``, ``scene_name``."""
     if "gt_depth" in reader:
-        _check_header(reader, "gt_depth", np.float32, shape=image_shape)
-        gt = reader.array("gt_depth").copy()
-        with np.errstate(invalid="ignore"):
-            gt[~np.isfinite(gt) | (gt <= 0) | (gt > MAX_DEPTH_M)] = np.nan
-        bundle.gt_depth = gt
+        bundle.gt_depth = _read_gt_depth(reader, image_shape)
     if "gt_world_to_camera" in reader:
-        hdr = reader.header("gt_world_to_camera")
-        if hdr.shape != (num_frames, 4, 4) or hdr.dtype.kind != "f":
-            raise BundleError(
-                f"gt_world_to_camera: expected float (N={num_frames}, 4, 4), "
-                f"got {hdr.dtype} {hdr.shape}"
-            )
-        gt_w2c = reader.array("gt_world_to_camera").astype(np.float64)
-        for i in range(num_frames):
-            try:
-                check_rigid(gt_w2c[i], f"gt_world_to_camera[{i}]")
-            except HndrError as exc:
-                raise BundleError(str(exc)) from None
-        bundle.gt_T_cam_from_world = opencv_from_arkit(gt_w2c)
+        bundle.gt_T_cam_from_world = _read_gt_poses(reader, bundle.num_frames)
     if "scene_name" in reader:
         sn = reader.array("scene_name")
         if sn.dtype.kind not in "US" or sn.shape != ():
             raise BundleError(f"scene_name: expected a 0-d string, got {sn.dtype} {sn.shape}")
         bundle.scene_name = str(sn.item() if sn.dtype.kind == "U" else sn.item().decode())
-    _load_capture_metadata(reader, bundle)
-    return bundle
+
+
+def _read_gt_depth(reader: NpzReader, image_shape) -> np.ndarray:
+    """Ground-truth depth, an (H, W) float32 array in metres, invalid pixels NaN."""
+    _check_header(reader, "gt_depth", np.float32, shape=image_shape)
+    gt = reader.array("gt_depth").copy()
+    with np.errstate(invalid="ignore"):
+        gt[~np.isfinite(gt) | (gt <= 0) | (gt > MAX_DEPTH_M)] = np.nan
+    return gt
+
+
+def _read_gt_poses(reader: NpzReader, num_frames: int) -> np.ndarray:
+    """Ground-truth poses as OpenCV world-to-camera, an (N, 4, 4) float64 array.
+
+    Raises
+    ------
+    BundleError
+        If the stored (N, 4, 4) ARKit view matrices have the wrong shape or dtype,
+        or one is not rigid.
+    """
+    hdr = reader.header("gt_world_to_camera")
+    if hdr.shape != (num_frames, 4, 4) or hdr.dtype.kind != "f":
+        raise BundleError(
+            f"gt_world_to_camera: expected float (N={num_frames}, 4, 4), "
+            f"got {hdr.dtype} {hdr.shape}"
+        )
+    gt_w2c = reader.array("gt_world_to_camera").astype(np.float64)
+    for i in range(num_frames):
+        try:
+            check_rigid(gt_w2c[i], f"gt_world_to_camera[{i}]")
+        except HndrError as exc:
+            raise BundleError(str(exc)) from None
+    return opencv_from_arkit(gt_w2c)
 
 
 def _string_key(reader: NpzReader, key: str, allowed) -> str:

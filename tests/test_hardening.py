@@ -305,6 +305,7 @@ def test_unsupported_compression_and_encrypted_members(tmp_path, how):
     "{'descr': [('a', 'O')], 'fortran_order': False, 'shape': (2,)}",
     "{'descr': '<f4', 'fortran_order': False}",
     "not a dict at all",
+    "oops",
     "{'descr': '<f4', 'fortran_order': False, 'shape': (2,), " + "'x': 1, " * 3000 + "}",
 ])
 def test_numpy_header_errors_are_one_line(tmp_path, header):
@@ -313,6 +314,8 @@ def test_numpy_header_errors_are_one_line(tmp_path, header):
         load_bundle(path)
     msg = str(exc.value)
     assert "\n" not in msg and "allow_pickle" not in msg
+    # the same file, the same message: numpy's parser names an object by its address
+    assert " at 0x" not in msg
 
 
 def test_corrupt_zip_directory_is_one_line(tmp_path):

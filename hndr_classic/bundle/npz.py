@@ -10,6 +10,7 @@ allow-list unpickler of :mod:`hndr_classic.bundle.safe_pickle`.
 from __future__ import annotations
 
 import io
+import re
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -28,9 +29,16 @@ MAX_HEADER_BYTES = 10_000
 
 
 def _one_line(exc: BaseException) -> str:
-    """First line of an exception message, for one-line errors."""
+    """First line of an exception message, for one-line errors.
+
+    Object reprs lose their memory address (``<ast.Name object at 0x7f...>`` from
+    numpy's header parser becomes ``<ast.Name object>``), so the same bad file gives
+    the same message on every run.
+    """
     text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__
+    if not text:
+        return type(exc).__name__
+    return re.sub(r" at 0x[0-9a-fA-F]+>", ">", text[0])[:200]
 
 
 def _check_declared_size(key: str, hdr: MemberHeader, data_bytes: int) -> tuple[int, int]:

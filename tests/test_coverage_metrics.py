@@ -135,6 +135,15 @@ def test_bench_classic_without_ground_truth(bundle, tmp_path, capsys):
     assert row["meets_pe"] in (True, False)
 
 
+def test_bench_classic_checks_variants_before_synthesising(tmp_path):
+    from hndr_classic.explicit.bench import main as bench_main
+
+    work = tmp_path / "w"
+    with pytest.raises(SystemExit, match="--variants: choose from"):
+        bench_main(["--scenes", "relief", "--work-dir", str(work), "--variants", "refind"])
+    assert not list(work.glob("*.npz"))
+
+
 def test_uncertainty_table_only_for_methods_with_depth_std():
     from compare.tables import uncertainty_table
 

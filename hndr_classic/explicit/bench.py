@@ -419,8 +419,9 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     overrides = json.loads(Path(args.config).read_text()) if args.config else {}
     setup = _Setup(work=work, overrides=overrides, threads=args.threads, gt_range=gt_range)
-    bundles = _prepare_bundles(args, work)
+    # before any bundle is synthesised: a typo must not cost a render
     variants = _parse_variants(args.variants)
+    bundles = _prepare_bundles(args, work)
     pairs = [(bp, variant) for bp in bundles for variant in variants]
     rows = [_run_variant(bp, variant, setup) for bp, variant in pairs]
     for r, (bp, _) in zip(rows, pairs):

@@ -33,7 +33,7 @@ from hndr_classic.errors import HndrError
 from hndr_classic.explicit.config import ClassicConfig, lidar_trend_degree, load_config
 from hndr_classic.explicit import brightness
 from hndr_classic.explicit import poses as pose_step
-from hndr_classic.explicit.model import LevelProblem
+from hndr_classic.explicit.model import DataTerms, LevelProblem
 from hndr_classic.explicit.solver import (
     LevelLog,
     LevelState,
@@ -717,78 +717,195 @@ def _rolling_decision_point(run: _Run, lv: int, step: int) -> bool:
 
 
 def _level_loop(run: _Run):
-    """Coarse-to-fine depth (and pose) refinement (stage 4)."""
-    cfg, plan = run.cfg, run.plan
+    """Coarse-to-fine depth (and pose) refinement (stage 4), one
+    :func:`_refine_level` per pyramid level, coarsest first.
+
+    Returns
+    -------
+    state : LevelState
+        The finest level's unknowns, (H, W) arrays at image resolution.
+    logs : list of LevelLog
+        One per level, coarsest first.
+    """
     logs: list[LevelLog] = []
     state = None
-    for step, lv in enumerate(reversed(range(len(plan.shapes)))):
+    for step, lv in enumerate(reversed(range(len(run.plan.shapes)))):
         # only the finest level's system is read (by _uncertainty): release the
         # coarser one before this level builds its own (at full resolution the
         # 960x720 problem was kept alive through the 1920x1440 solve)
         run.last_level = None
-        defer = _rolling_decision_point(run, lv, step)
-        z_lidar = run.z_lidar(lv)
-        problem = run.problem(lv, z_lidar)
-        wts = _level_weights(cfg, problem)
-        state, problem.z_lidar, init_c = _level_start(run, lv, state, z_lidar)
-        if run.reseed_pending:
-            state = _reseed(run, problem, lv, state)
-            run.reseed_pending = False
-        idx = plan.level_idx[lv]
-        if run.lidar_var is not None:   # a level finer than the one it was measured on
-            wts = _likelihood_weights(run, problem, wts, lv, state, idx)
-        state, d, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
-                                    frames=[problem.frames[k] for k in idx], bar=run.bar,
-                                    init_c=init_c)
-        if run.poses.rolling is not None and lv > _pose_level(plan.shapes, cfg):
-            # the readout time on the coarser levels too: each level's depth then
-            # adapts to it before the next estimate (at the pose level alone, the
-            # alternation with a depth fitted under the prior's value was slow)
-            _readout_round(run, problem, lv, state.depth().astype(np.float32),
-                           pose_step.residual_variance(problem), idx)
-            problem.frames = run.poses.geometries(plan.qry, lv)
-            problem._rays.clear()
-        if run.pose_level(lv):
-            # with this level's depth the warp registers to a fraction of a pixel
-            # (the first estimate was at the LiDAR depth); the pose rounds' depth
-            # refits then see the new gains (estimates after the rounds were
-            # measured not to move toward the true gains, relief 480x360)
-            _brightness(run, problem, lv, state.depth())
-            # the depth under the stored poses shows their path scale against the
-            # LiDAR; then alternate per-frame poses, depth, and the gauge
-            state = _gauge(run, problem, lv, state)
-            for round_ in range(cfg.pose_rounds):
-                _pose_round(run, problem, lv, state.depth().astype(np.float32), idx)
-                if defer and round_ == 0:
-                    _rolling_shutter_decision(run, estimated=True)
-                    problem.frames = run.poses.geometries(plan.qry, lv)
-                    problem._rays.clear()
-                state, d, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
-                                            level=lv, frames=[problem.frames[k] for k in idx],
-                                            bar=run.bar, log=log)
-                state = _gauge(run, problem, lv, state)
-            if cfg.pose_research and run.z_search is not None:
-                # the plane sweep again, under the refined poses: per-frame pose
-                # error misregisters the sweep's frames at depth edges
-                _search(run)
-                if run.search_lv == lv:
-                    state = _reseed(run, problem, lv, state)
-                    state, d, log = solve_level(problem, state, wts, cfg.pose_refit_iterations,
-                                                level=lv,
-                                                frames=[problem.frames[k] for k in idx],
-                                                bar=run.bar, log=log)
-                else:
-                    run.reseed_pending = True
-        if lv == _pose_level(plan.shapes, cfg) and _final_solve_on(cfg):
-            state, d, log, wts = _lidar_likelihood(run, problem, wts, d, idx, state, log, lv)
-        if not wts.update_c:
-            state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
+        state, log = _refine_level(run, step, lv, state)
         logs.append(log)
-        if cfg.uncertainty:
-            run.last_level = (problem, wts, d, len(idx), state.c.copy())
-            if plan.shapes[lv][0] * plan.shapes[lv][1] <= cfg.uncertainty_max_pixels:
-                run.unc_level = run.last_level
     return state, logs
+
+
+def _refine_level(run: _Run, step: int, lv: int, state: LevelState | None
+                  ) -> tuple[LevelState, LevelLog]:
+    """One level of :func:`_level_loop`: its depth solve, the readout step (coarser
+    than the pose level), the pose stage (:func:`_pose_stage`, on the pose level) and
+    the solve under the LiDAR's likelihood (:func:`_lidar_likelihood`).
+
+    Parameters
+    ----------
+    step : int
+        The level's place in the loop, 0 the coarsest (indexes ``plan.iters``).
+    lv : int
+        Pyramid level, 0 the finest.
+    state : LevelState or None
+        The coarser level's unknowns, on its shape; ``None`` on the coarsest.
+
+    Returns
+    -------
+    state : LevelState
+        This level's unknowns, ``plan.shapes[lv]`` (h, w) arrays.
+    log : LevelLog
+        Every solve of the level.
+    """
+    cfg, plan = run.cfg, run.plan
+    defer = _rolling_decision_point(run, lv, step)
+    problem, wts, state, init_c = _level_setup(run, lv, state)
+    idx = plan.level_idx[lv]
+    state, d, log = solve_level(problem, state, wts, plan.iters[step], level=lv,
+                                frames=[problem.frames[k] for k in idx], bar=run.bar,
+                                init_c=init_c)
+    if run.poses.rolling is not None and lv > _pose_level(plan.shapes, cfg):
+        _coarse_readout_round(run, problem, lv, state)
+    if run.pose_level(lv):
+        state, d, log = _pose_stage(run, problem, wts, lv, state, d, log, defer)
+    if lv == _pose_level(plan.shapes, cfg) and _final_solve_on(cfg):
+        state, d, log, wts = _lidar_likelihood(run, problem, wts, d, idx, state, log, lv)
+    if not wts.update_c:
+        state.c0 = state.c0 if state.c0 is not None else np.ones(plan.shapes[lv])
+    _keep_level_system(run, problem, wts, d, lv, state)
+    return state, log
+
+
+def _level_setup(run: _Run, lv: int, state: LevelState | None
+                 ) -> tuple[LevelProblem, LevelWeights, LevelState, np.ndarray | None]:
+    """Problem, weights and starting state of level ``lv``, before its first solve.
+
+    Returns
+    -------
+    problem : LevelProblem
+        The level's frames at the current poses; ``z_lidar`` its LiDAR target.
+    wts : LevelWeights
+        At the LiDAR's likelihood once ``run.lidar_var`` is measured.
+    state : LevelState
+        ``state`` carried up to ``plan.shapes[lv]`` (:func:`_level_start`), or the
+        first level's; reseeded where a repeated sweep is pending (:func:`_reseed`).
+    init_c : (h, w) bool array or None
+        :func:`~.solver.solve_level`'s ``init_c`` (first level only).
+    """
+    z_lidar = run.z_lidar(lv)
+    problem = run.problem(lv, z_lidar)
+    wts = _level_weights(run.cfg, problem)
+    state, problem.z_lidar, init_c = _level_start(run, lv, state, z_lidar)
+    if run.reseed_pending:
+        state = _reseed(run, problem, lv, state)
+        run.reseed_pending = False
+    if run.lidar_var is not None:   # a level finer than the one it was measured on
+        wts = _likelihood_weights(run, problem, wts, lv, state, run.plan.level_idx[lv])
+    return problem, wts, state, init_c
+
+
+def _refresh_frames(run: _Run, problem: LevelProblem, lv: int) -> None:
+    """Re-read ``problem.frames`` from ``run.poses`` after its poses or its
+    rolling-shutter model changed."""
+    problem.frames = run.poses.geometries(run.plan.qry, lv)
+    problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
+
+
+def _coarse_readout_round(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> None:
+    """The readout-time step (:func:`_readout_round`) on a level coarser than the pose
+    level, at the level's solved depth and stored poses."""
+    # the readout time on the coarser levels too: each level's depth then
+    # adapts to it before the next estimate (at the pose level alone, the
+    # alternation with a depth fitted under the prior's value was slow)
+    _readout_round(run, problem, lv, state.depth().astype(np.float32),
+                   pose_step.residual_variance(problem), run.plan.level_idx[lv])
+    _refresh_frames(run, problem, lv)
+
+
+def _pose_stage(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int,
+                state: LevelState, d: DataTerms, log: LevelLog, defer: bool
+                ) -> tuple[LevelState, DataTerms, LevelLog]:
+    """The pose level after its depth solve: brightness, the scale gauge,
+    ``pose_rounds`` rounds of :func:`_pose_depth_round`, then the plane sweep again
+    under the refined poses (:func:`_research`).
+
+    ``defer``: the rolling-shutter decision waits for the first pose round
+    (:func:`_rolling_decision_point`). Returns ``(state, d, log)`` as
+    :func:`~.solver.solve_level` does, at the level's shape.
+    """
+    cfg = run.cfg
+    # with this level's depth the warp registers to a fraction of a pixel
+    # (the first estimate was at the LiDAR depth); the pose rounds' depth
+    # refits then see the new gains (estimates after the rounds were
+    # measured not to move toward the true gains, relief 480x360)
+    _brightness(run, problem, lv, state.depth())
+    # the depth under the stored poses shows their path scale against the
+    # LiDAR; then alternate per-frame poses, depth, and the gauge
+    state = _gauge(run, problem, lv, state)
+    for round_ in range(cfg.pose_rounds):
+        state, d, log = _pose_depth_round(run, problem, wts, lv, state, log,
+                                          decide=defer and round_ == 0)
+    if cfg.pose_research and run.z_search is not None:
+        state, d, log = _research(run, problem, wts, lv, state, d, log)
+    return state, d, log
+
+
+def _pose_depth_round(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int,
+                      state: LevelState, log: LevelLog, decide: bool
+                      ) -> tuple[LevelState, DataTerms, LevelLog]:
+    """One round of the pose stage: per-frame poses at the current depth
+    (:func:`_pose_round`), the depth refit under them, then the scale gauge.
+    ``decide``: make the deferred rolling-shutter decision before the refit, so the
+    refit already runs under the kept (or dropped) model."""
+    _pose_round(run, problem, lv, state.depth().astype(np.float32), run.plan.level_idx[lv])
+    if decide:
+        _rolling_shutter_decision(run, estimated=True)
+        _refresh_frames(run, problem, lv)
+    state, d, log = _refit(run, problem, wts, lv, state, log)
+    return _gauge(run, problem, lv, state), d, log
+
+
+def _refit(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int, state: LevelState,
+           log: LevelLog) -> tuple[LevelState, DataTerms, LevelLog]:
+    """``pose_refit_iterations`` depth passes of level ``lv`` under changed poses or a
+    reseeded depth, recorded in ``log``; as :func:`~.solver.solve_level`."""
+    idx = run.plan.level_idx[lv]
+    return solve_level(problem, state, wts, run.cfg.pose_refit_iterations, level=lv,
+                       frames=[problem.frames[k] for k in idx], bar=run.bar, log=log)
+
+
+def _research(run: _Run, problem: LevelProblem, wts: LevelWeights, lv: int,
+              state: LevelState, d: DataTerms, log: LevelLog
+              ) -> tuple[LevelState, DataTerms, LevelLog]:
+    """The plane sweep again (:func:`_search`), under the pose level's refined poses:
+    per-frame pose error misregisters the sweep's frames at depth edges. Its winners
+    reseed this level and are refitted where the sweep ran on it; else the next,
+    finer level takes them (``run.reseed_pending``)."""
+    _search(run)
+    if run.search_lv == lv:
+        state = _reseed(run, problem, lv, state)
+        state, d, log = _refit(run, problem, wts, lv, state, log)
+    else:
+        run.reseed_pending = True
+    return state, d, log
+
+
+def _keep_level_system(run: _Run, problem: LevelProblem, wts: LevelWeights, d: DataTerms,
+                       lv: int, state: LevelState) -> None:
+    """Keep the solved level's system for ``depth_std`` (:func:`_uncertainty`): as
+    ``run.last_level``, and as ``run.unc_level`` if at most
+    ``uncertainty_max_pixels``: ``(problem, wts, d, frame count, c)``, ``c`` a copy of
+    the level's (h, w) confidence."""
+    cfg, s = run.cfg, run.plan.shapes[lv]
+    if not cfg.uncertainty:
+        return
+    run.last_level = (problem, wts, d, len(run.plan.level_idx[lv]), state.c.copy())
+    if s[0] * s[1] <= cfg.uncertainty_max_pixels:
+        run.unc_level = run.last_level
 
 
 def _final_solve_on(cfg: ClassicConfig) -> bool:

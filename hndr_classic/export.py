@@ -43,7 +43,8 @@ from hndr_classic.bundle.npz import NpzReader
 from hndr_classic.errors import HndrError
 from hndr_classic.geometry.projection import pixel_grid, unproject
 
-#: Every export format, in the order they are written.
+#: Every export format (files are written tiff, png, normals, ply, camera, then the
+#: sidecar ``export.json``, whatever order a caller lists them in).
 FORMATS = ("tiff", "png", "ply", "camera", "normals")
 #: Default depth quantisation of the 16-bit PNGs: 0.1 mm per unit (max 6.5535 m).
 DEFAULT_PNG_SCALE_M = 1e-4
@@ -359,6 +360,142 @@ def _write_ply(path: Path, vertices: np.ndarray, comments: list[str]) -> None:
         PlyData([el], text=False, byte_order="<", comments=comments).write(str(tmp))
 
 
+def _image_maps(inp: ExportInput) -> dict[str, np.ndarray]:
+    """The maps written as TIFF and PNG, keyed by file stem.
+
+    Returns
+    -------
+    maps : dict of str to (H, W) array
+        ``depth``, then ``confidence`` and ``depth_std`` where the result has them;
+        this order is the order of the files and of their sidecar entries.
+    """
+    maps: dict[str, np.ndarray] = {"depth": inp.depth}
+    for key, a in (("confidence", inp.confidence), ("depth_std", inp.depth_std)):
+        if a is not None:
+            maps[key] = a
+    return maps
+
+
+def _write_tiffs(out: Path, maps: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Write ``<name>.tiff`` (float32, lossless) for each map.
+
+    Parameters
+    ----------
+    out : Path
+        Output folder.
+    maps : dict of str to (H, W) array
+        From :func:`_image_maps`; confidence in [0, 1], the others in metres.
+
+    Returns
+    -------
+    files : dict
+        The sidecar entries, ``<name>_tiff``.
+    """
+    files: dict[str, dict] = {}
+    for name, a in maps.items():
+        unit = "[0, 1]" if name == "confidence" else "metres"
+        _write_tiff(out / f"{name}.tiff", a, f"hndr {name}, float32 {unit}, NaN = none")
+        files[f"{name}_tiff"] = {"file": f"{name}.tiff", "dtype": "float32",
+                                 "unit": unit, "invalid": "NaN"}
+    return files
+
+
+def _confidence_units(confidence: np.ndarray) -> np.ndarray:
+    """Confidence in [0, 1] to (H, W) uint16 ``round(c * 65535)``; NaN becomes 0.
+
+    Confidence has no invalid code: 0 is simply zero confidence.
+    """
+    return np.rint(np.clip(np.nan_to_num(confidence.astype(np.float64)), 0, 1)
+                   * PNG_MAX).astype(np.uint16)
+
+
+def _write_pngs(out: Path, maps: dict[str, np.ndarray], scale_m: float) -> dict[str, dict]:
+    """Write ``<name>.png`` (16-bit grey, scale in its text chunks) for each map.
+
+    Parameters
+    ----------
+    out : Path
+        Output folder.
+    maps : dict of str to (H, W) array
+        From :func:`_image_maps`.
+    scale_m : float
+        Metres per unit of the depth and depth_std PNGs (confidence: 1 / 65535).
+
+    Returns
+    -------
+    files : dict
+        The sidecar entries, ``<name>_png``.
+    """
+    files: dict[str, dict] = {}
+    for name, a in maps.items():
+        if name == "confidence":
+            scale = 1.0 / PNG_MAX
+            units, sat, invalid, unit = _confidence_units(a), 0, None, "confidence"
+        else:
+            scale = scale_m
+            units, sat = quantise_depth_png(a, scale)
+            invalid, unit = 0, "m"
+            if sat:
+                # stacklevel 3: blame the caller of export_result, not this helper
+                warnings.warn(f"{name}: {sat} pixels beyond {PNG_MAX * scale:.4g} m "
+                              f"written as 0 (no depth) in {name}.png; use a larger "
+                              "--png-scale", stacklevel=3)
+        text = {"hndr:quantity": name, "hndr:scale": repr(scale), "hndr:unit": unit,
+                "hndr:decode": f"{name} = value * scale" +
+                               ("" if invalid is None else "; 0 = none")}
+        _write_png16_grey(out / f"{name}.png", units, text)
+        files[f"{name}_png"] = {"file": f"{name}.png", "dtype": "uint16", "scale": scale,
+                                "unit": unit, "invalid": invalid,
+                                "max_error": scale / 2, "saturated_pixels": sat}
+    return files
+
+
+def _write_normals(out: Path, depth: np.ndarray, K: np.ndarray) -> dict:
+    """Write ``normals.png`` (16-bit RGB, reference camera frame) from the depth.
+
+    Parameters
+    ----------
+    out : Path
+    depth : (H, W) array
+        Metres.
+    K : (3, 3) array
+
+    Returns
+    -------
+    entry : dict
+        Its sidecar entry.
+    """
+    from hndr_classic.viz import depth_normals
+
+    _write_png16_rgb(out / "normals.png", encode_normals_png(depth_normals(depth, K)))
+    return {"file": "normals.png", "dtype": "uint16 RGB",
+            "frame": "reference camera, OpenCV axes",
+            "decode": "n = value / 65535 * 2 - 1", "invalid": [0, 0, 0]}
+
+
+def _write_points(out: Path, inp: ExportInput, image: np.ndarray | None, K: np.ndarray,
+                  T_cam_from_world: np.ndarray, options: ExportOptions) -> dict:
+    """Write ``points.ply`` (see :func:`point_cloud` for the arguments).
+
+    Returns
+    -------
+    entry : dict
+        Its sidecar entry: point count, frame, the filters applied, the properties.
+    """
+    verts = point_cloud(inp, image, K, T_cam_from_world, options)
+    frame = ("reference camera, OpenCV axes (x right, y down, z forward)"
+             if options.frame == "camera" else "ARKit world frame of the bundle")
+    _write_ply(out / "points.ply", verts,
+               [f"hndr point cloud from {inp.method or 'depth'}", f"frame: {frame}",
+                "units: metres; confidence in [0, 1]; sigma = depth std in metres"])
+    return {
+        "file": "points.ply", "points": int(len(verts)), "frame": options.frame,
+        "frame_description": frame, "stride": int(options.stride),
+        "min_confidence": options.min_confidence, "min_depth_m": options.min_depth_m,
+        "max_depth_m": options.max_depth_m, "properties": list(verts.dtype.names or ()),
+        "order": "row-major over the kept pixels"}
+
+
 def export_result(inp: ExportInput, bundle, out_dir, options: ExportOptions | None = None) -> dict:
     """Write the export files of a result into ``out_dir``.
 
@@ -395,61 +532,21 @@ def export_result(inp: ExportInput, bundle, out_dir, options: ExportOptions | No
     files: dict[str, dict] = {}
     sidecar = {"source_method": inp.method, "bundle": str(bundle.path), "width": W, "height": H,
                "files": files}
-    maps: dict[str, np.ndarray] = {"depth": inp.depth}
-    for key, a in (("confidence", inp.confidence), ("depth_std", inp.depth_std)):
-        if a is not None:
-            maps[key] = a
+    # A fixed file order, whatever order options.formats lists: the sidecar's keys follow it.
+    maps = _image_maps(inp)
     if "tiff" in options.formats:
-        for name, a in maps.items():
-            unit = "[0, 1]" if name == "confidence" else "metres"
-            _write_tiff(out / f"{name}.tiff", a, f"hndr {name}, float32 {unit}, NaN = none")
-            files[f"{name}_tiff"] = {"file": f"{name}.tiff", "dtype": "float32",
-                                     "unit": unit, "invalid": "NaN"}
+        files.update(_write_tiffs(out, maps))
     if "png" in options.formats:
-        for name, a in maps.items():
-            if name == "confidence":
-                scale = 1.0 / PNG_MAX
-                units = np.rint(np.clip(np.nan_to_num(a.astype(np.float64)), 0, 1) * PNG_MAX).astype(np.uint16)
-                sat, invalid, unit = 0, None, "confidence"
-            else:
-                scale = options.png_scale_m
-                units, sat = quantise_depth_png(a, scale)
-                invalid, unit = 0, "m"
-                if sat:
-                    warnings.warn(f"{name}: {sat} pixels beyond {PNG_MAX * scale:.4g} m "
-                                  f"written as 0 (no depth) in {name}.png; use a larger "
-                                  "--png-scale", stacklevel=2)
-            text = {"hndr:quantity": name, "hndr:scale": repr(scale), "hndr:unit": unit,
-                    "hndr:decode": f"{name} = value * scale" +
-                                   ("" if invalid is None else "; 0 = none")}
-            _write_png16_grey(out / f"{name}.png", units, text)
-            files[f"{name}_png"] = {"file": f"{name}.png", "dtype": "uint16", "scale": scale,
-                                    "unit": unit, "invalid": invalid,
-                                    "max_error": scale / 2, "saturated_pixels": sat}
+        files.update(_write_pngs(out, maps, options.png_scale_m))
     if "normals" in options.formats:
-        from hndr_classic.viz import depth_normals
-
-        _write_png16_rgb(out / "normals.png", encode_normals_png(depth_normals(inp.depth, K)))
-        files["normals_png"] = {"file": "normals.png", "dtype": "uint16 RGB",
-                                "frame": "reference camera, OpenCV axes",
-                                "decode": "n = value / 65535 * 2 - 1", "invalid": [0, 0, 0]}
+        files["normals_png"] = _write_normals(out, inp.depth, K)
     if "ply" in options.formats:
         image = bundle.image(0) if bundle.has_images else None
-        verts = point_cloud(inp, image, K, T, options)
-        frame = ("reference camera, OpenCV axes (x right, y down, z forward)"
-                 if options.frame == "camera" else "ARKit world frame of the bundle")
-        _write_ply(out / "points.ply", verts,
-                   [f"hndr point cloud from {inp.method or 'depth'}", f"frame: {frame}",
-                    "units: metres; confidence in [0, 1]; sigma = depth std in metres"])
-        files["points_ply"] = {
-            "file": "points.ply", "points": int(len(verts)), "frame": options.frame,
-            "frame_description": frame, "stride": int(options.stride),
-            "min_confidence": options.min_confidence, "min_depth_m": options.min_depth_m,
-            "max_depth_m": options.max_depth_m, "properties": list(verts.dtype.names or ()),
-            "order": "row-major over the kept pixels"}
+        files["points_ply"] = _write_points(out, inp, image, K, T, options)
     if "camera" in options.formats:
         write_json(out / "camera.json", camera_json(K, (H, W), T))
         files["camera_json"] = {"file": "camera.json"}
+    # Last, so that export.json is only written once every file it lists is.
     write_json(out / "export.json", sidecar)
     return sidecar
 

@@ -268,3 +268,25 @@ def test_parallax_cli_with_bundle_writes_anaglyph(bundles, tmp_path, capsys):
     assert "pose-only" in capsys.readouterr().err
     assert main(["parallax", "--bundle", str(fb), "--frame", "6", "--out", str(out)]) == 2
     assert "frame: must be in 1..5" in capsys.readouterr().err
+
+
+def test_parallax_cli_closes_the_bundle_on_errors(bundles, tmp_path, monkeypatch):
+    import hndr_classic.bundle as hb
+
+    fb, pb = bundles
+    opened, closed = [], []
+    real = hb.load_bundle
+
+    def tracking_load(*a, **kw):
+        b = real(*a, **kw)
+        opened.append(b)
+        close = b.close
+        b.close = lambda: (closed.append(b), close())[1]
+        return b
+
+    monkeypatch.setattr(hb, "load_bundle", tracking_load)
+    out = tmp_path / "err"
+    assert main(["parallax", "--bundle", str(pb), "--out", str(out)]) == 2
+    assert main(["parallax", "--bundle", str(fb), "--frame", "6", "--out", str(out)]) == 2
+    assert main(["parallax", "--bundle", str(fb), "--out", str(out)]) == 0
+    assert len(opened) == 3 and [id(b) for b in closed] == [id(b) for b in opened]

@@ -5,13 +5,16 @@ disparity curve and plane-rectified anaglyphs)."""
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from pathlib import Path
 
 import numpy as np
 
 from hndr_classic.atomic import write_json
 from hndr_classic.errors import HndrError
+
+if TYPE_CHECKING:  # bundles are loaded lazily, only by the commands that read one
+    from hndr_classic.bundle import Bundle
 
 
 # --------------------------------------------------------------------------- import-app
@@ -184,28 +187,70 @@ def write_anaglyph_figures(bundle, out: Path, rectify_depth_m: float, curve=None
 
 def _cmd_parallax(args) -> int:
     from hndr_classic.capture.parallax import parse_depth_range
+
+    depths = parse_depth_range(args.depth_m)
+    feature_m = args.feature_mm / 1000.0
+    bundle, K, source = _parallax_camera(args)
+    try:   # the bundle is closed on every way out, errors included
+        focal = float(K[0, 0])
+        baseline_m = _parallax_baseline_m(args, bundle)
+        rows = parallax_table(focal, baseline_m, depths, feature_m)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        curve_path = _plot_curve(out / "parallax_curve.png", focal, baseline_m, depths,
+                                 feature_m)
+        result = {"intrinsics": source, "focal_px": focal, "baseline_mm": baseline_m * 1000.0,
+                  "feature_mm": args.feature_mm, "table": rows, "plot": curve_path.name}
+        if bundle is not None:
+            result["anaglyph"] = _parallax_anaglyph(args, bundle, out, focal, baseline_m,
+                                                    depths, feature_m)
+    finally:
+        if bundle is not None:
+            bundle.close()
+    write_json(out / "parallax.json", result)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    _print_parallax_report(result, out)
+    return 0
+
+
+def _parallax_camera(args) -> tuple[Bundle | None, np.ndarray, str]:
+    """Intrinsics for ``hndr parallax``: frame 0 of ``--bundle``, else the iPhone
+    12 Pro default at full resolution.
+
+    Returns
+    -------
+    bundle : Bundle or None
+        The open ``--bundle`` (the caller closes it); None without one.
+    K : (3, 3) float64
+        Portrait intrinsics, px.
+    source : str
+        Where ``K`` came from, for the report.
+    """
     from hndr_classic.geometry.camera import (
         FULL_IMAGE_SHAPE,
         IPHONE12PRO_K_LANDSCAPE,
         portrait_intrinsics,
     )
 
-    depths = parse_depth_range(args.depth_m)
-    feature_m = args.feature_mm / 1000.0
-    bundle = None
-    if args.bundle:
-        from hndr_classic.bundle import load_bundle
-
-        bundle = load_bundle(args.bundle, warn=False)
-        if bundle.K is None:
-            raise HndrError(f"{args.bundle}: pose-only bundle; parallax needs a frame bundle")
-        K = bundle.K[0]
-        assert bundle.image_shape is not None  # set with K on frame bundles
-        source = f"{args.bundle} (frame 0, {bundle.image_shape[0]}x{bundle.image_shape[1]})"
-    else:
+    if not args.bundle:
         K = portrait_intrinsics(IPHONE12PRO_K_LANDSCAPE, FULL_IMAGE_SHAPE[1])
-        source = "iPhone 12 Pro default (1920x1440)"
-    focal = float(K[0, 0])
+        return None, K, "iPhone 12 Pro default (1920x1440)"
+    from hndr_classic.bundle import load_bundle
+
+    bundle = load_bundle(args.bundle, warn=False)
+    if bundle.K is None:
+        bundle.close()
+        raise HndrError(f"{args.bundle}: pose-only bundle; parallax needs a frame bundle")
+    assert bundle.image_shape is not None  # set with K on frame bundles
+    source = f"{args.bundle} (frame 0, {bundle.image_shape[0]}x{bundle.image_shape[1]})"
+    return bundle, bundle.K[0], source
+
+
+def _parallax_baseline_m(args, bundle: Bundle | None) -> float:
+    """Baseline for ``hndr parallax``, m: ``--baseline-mm``, else the bundle's
+    largest baseline from frame 0, else 6 mm."""
     if args.baseline_mm is not None:
         baseline_m = args.baseline_mm / 1000.0
     elif bundle is not None:
@@ -214,35 +259,29 @@ def _cmd_parallax(args) -> int:
             raise HndrError(f"{args.bundle}: zero baseline; give --baseline-mm")
     else:
         baseline_m = 0.006
-    if not baseline_m > 0:
+    if not baseline_m > 0:  # also rejects NaN
         raise HndrError(f"baseline-mm: must be positive, got {args.baseline_mm}")
-    rows = parallax_table(focal, baseline_m, depths, feature_m)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    curve_path = _plot_curve(out / "parallax_curve.png", focal, baseline_m, depths, feature_m)
-    result = {"intrinsics": source, "focal_px": focal, "baseline_mm": baseline_m * 1000.0,
-              "feature_mm": args.feature_mm, "table": rows, "plot": curve_path.name}
-    if bundle is not None:
-        from hndr_classic.capture.parallax import feature_disparity_px
+    return baseline_m
 
-        label = f"{args.feature_mm:g} mm feature, b = {baseline_m * 1000:.2f} mm"
-        result["anaglyph"] = write_anaglyph_figures(
-            bundle, out, args.rectify_depth_m,
-            curve=(depths, feature_disparity_px(focal, baseline_m, depths, feature_m), label),
-            frame=args.frame)
-        bundle.close()
-    write_json(out / "parallax.json", result)
-    if args.json:
-        print(json.dumps(result))
-        return 0
-    print(f"intrinsics: {source}, f = {focal:.1f} px; baseline {baseline_m * 1000:.3f} mm; "
-          f"feature {args.feature_mm:g} mm")
-    key = [k for k in rows[0] if k.startswith("depth_step")][0]
-    print(f"{'depth [m]':>9} {'f b / z [px]':>13} {'feature Δ [px]':>15} {'dz @0.1px [mm]':>15}")
-    step = max(1, len(rows) // 12)
-    for r in rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else []):
-        print(f"{r['depth_m']:>9.3f} {r['disparity_px']:>13.3f} "
-              f"{r['feature_disparity_px']:>15.4f} {r[key]:>15.3f}")
+
+def _parallax_anaglyph(args, bundle: Bundle, out: Path, focal_px: float, baseline_m: float,
+                       depths_m: np.ndarray, feature_m: float) -> dict:
+    """Write the bundle's anaglyph figures, the composite with the feature-disparity
+    curve ``f b/(z-d) - f b/z`` (px) over ``depths_m`` ((D,), m); return their info."""
+    from hndr_classic.capture.parallax import feature_disparity_px
+
+    label = f"{args.feature_mm:g} mm feature, b = {baseline_m * 1000:.2f} mm"
+    return write_anaglyph_figures(
+        bundle, out, args.rectify_depth_m,
+        curve=(depths_m, feature_disparity_px(focal_px, baseline_m, depths_m, feature_m), label),
+        frame=args.frame)
+
+
+def _print_parallax_report(result: dict[str, Any], out: Path) -> None:
+    """Print the plain-text form of ``hndr parallax``'s JSON ``result``."""
+    print(f"intrinsics: {result['intrinsics']}, f = {result['focal_px']:.1f} px; "
+          f"baseline {result['baseline_mm']:.3f} mm; feature {result['feature_mm']:g} mm")
+    _print_parallax_table(result["table"])
     if "anaglyph" in result:
         a = result["anaglyph"]
         print(f"anaglyph: frame 0 vs frame {a['frame']} (baseline {a['baseline_mm']:.3f} mm, "
@@ -251,7 +290,17 @@ def _cmd_parallax(args) -> int:
               f"rotation removed {a['mean_absdiff_rotation_removed']:.2f}, "
               f"rectified {a['mean_absdiff_rectified']:.2f}")
     print(f"plots and parallax.json in {out}")
-    return 0
+
+
+def _print_parallax_table(rows: list[dict]) -> None:
+    """Print about a dozen evenly spaced rows of :func:`parallax_table`, always
+    ending with the last depth (long depth ranges would flood the terminal)."""
+    key = [k for k in rows[0] if k.startswith("depth_step")][0]
+    print(f"{'depth [m]':>9} {'f b / z [px]':>13} {'feature Δ [px]':>15} {'dz @0.1px [mm]':>15}")
+    step = max(1, len(rows) // 12)
+    for r in rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else []):
+        print(f"{r['depth_m']:>9.3f} {r['disparity_px']:>13.3f} "
+              f"{r['feature_disparity_px']:>15.4f} {r[key]:>15.3f}")
 
 
 def register(subparsers) -> None:

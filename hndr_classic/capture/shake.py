@@ -10,11 +10,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hndr_classic.geometry.camera import FULL_IMAGE_SHAPE, portrait_intrinsics
 from hndr_classic.capture.parallax import disparity_px
+
+if TYPE_CHECKING:  # matplotlib is imported lazily, only when plotting
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -152,33 +157,71 @@ def plot_shake(stats: list[ShakeStats], out_dir, depth_m: float, dpi: int = 90) 
     """
     import matplotlib
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # before pyplot's first import: files only, no display
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One colour per bundle, the same in every figure.
+    colors = plt.cm.tab10(np.arange(len(stats)) % 10)
+    lim = _inplane_limit_mm(stats)
+    # List items evaluate in order: each figure is drawn, saved and closed before
+    # the next is drawn, so only one is open at a time.
+    return [
+        _save_png(_draw_paths(stats, colors, lim), out_dir / "shake_paths.png", dpi),
+        _save_png(_draw_distribution(stats, lim), out_dir / "shake_distribution.png", dpi),
+        _save_png(_draw_rotation(stats, colors), out_dir / "shake_rotation.png", dpi),
+        _save_png(_draw_disparity(stats, colors, depth_m), out_dir / "shake_disparity.png", dpi),
+    ]
+
+
+def _inplane_limit_mm(stats: list[ShakeStats]) -> float:
+    """Half-width of the square in-plane plot window, mm.
+
+    10 % beyond the largest ``|x|`` or ``|y|`` of any camera centre, and at least
+    1 mm so that a camera that barely moved still gets a readable window. The path
+    figure and the position histogram share it, so both show the same square.
+    """
+    lim = 1.0
+    for s in stats:
+        lim = max(lim, float(np.abs(s.centres_mm[:, :2]).max()) * 1.1)
+    return lim
+
+
+def _save_png(fig: Figure, path: Path, dpi: int) -> Path:
+    """Write ``fig`` to the PNG ``path`` atomically (no half-written file on
+    failure), close it and return ``path``."""
     import matplotlib.pyplot as plt
 
     from hndr_classic.atomic import atomic_path
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return path
 
-    def save(fig, name):
-        p = out_dir / name
-        with atomic_path(p, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=dpi)
-        plt.close(fig)
-        paths.append(p)
 
-    colors = plt.cm.tab10(np.arange(len(stats)) % 10)
-    # Paths.
+def _draw_paths(stats: list[ShakeStats], colors: np.ndarray, lim: float) -> Figure:
+    """Figure: each bundle's in-plane camera-centre path, with a dashed circle at
+    its median displacement.
+
+    Parameters
+    ----------
+    stats : list of ShakeStats
+    colors : (S, 4) float64
+        RGBA colour of each of the S bundles.
+    lim : float
+        Half-width of the plot window, mm (reference x right, y down).
+    """
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 6), constrained_layout=True)
-    lim = 1.0
     for s, c in zip(stats, colors):
         x, y = s.centres_mm[:, 0], s.centres_mm[:, 1]
         ax.plot(x, y, "-", color=c, lw=1, label=f"{s.name} (max {s.max_baseline_mm:.2f} mm)")
-        ax.plot(x[-1:], y[-1:], "o", color=c, ms=4)
+        ax.plot(x[-1:], y[-1:], "o", color=c, ms=4)  # marks where the capture ended
         ax.add_patch(plt.Circle((0, 0), s.median_displacement_mm, color=c, fill=False, ls="--",
                                 lw=0.8))
-        lim = max(lim, float(np.abs(s.centres_mm[:, :2]).max()) * 1.1)
     ax.plot([0], [0], "k+", ms=10)
     ax.set_xlim(-lim, lim)
     ax.set_ylim(lim, -lim)  # image y points down
@@ -186,54 +229,121 @@ def plot_shake(stats: list[ShakeStats], out_dir, depth_m: float, dpi: int = 90) 
     ax.set_xlabel("camera x (right) relative to frame 0 [mm]")
     ax.set_ylabel("camera y (down) relative to frame 0 [mm]")
     ax.set_title("in-plane hand-shake path (dashed: median displacement)")
-    if len(stats) <= 10:
+    if len(stats) <= 10:  # beyond that the legend would hide the paths
         ax.legend(fontsize=7, loc="upper right")
-    save(fig, "shake_paths.png")
+    return fig
 
-    # Distribution.
+
+def _draw_distribution(stats: list[ShakeStats], lim: float) -> Figure:
+    """Figure: a position histogram (left) and a displacement histogram (right)
+    pooled over all frames of all bundles.
+
+    Parameters
+    ----------
+    stats : list of ShakeStats
+    lim : float
+        Half-width of the position histogram's window, mm.
+    """
+    import matplotlib.pyplot as plt
+
     xy = np.concatenate([s.centres_mm[:, :2] for s in stats])
+    # Frame 0 sits at zero displacement by construction, so it is left out; if no
+    # bundle has a second frame a single zero keeps the histogram drawable.
     disp = np.concatenate([s.displacement_mm[1:] for s in stats]) if any(
         s.num_frames > 1 for s in stats) else np.zeros(1)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), constrained_layout=True)
-    hb = axes[0].hist2d(xy[:, 0], xy[:, 1], bins=40, range=[[-lim, lim], [-lim, lim]],
-                        cmap="viridis", cmin=1)
-    fig.colorbar(hb[3], ax=axes[0], label="frames")
-    axes[0].set_ylim(lim, -lim)
-    axes[0].set_aspect("equal")
-    axes[0].set_xlabel("camera x relative to frame 0 [mm]")
-    axes[0].set_ylabel("camera y relative to frame 0 [mm]")
-    axes[0].set_title(f"positions of all frames ({len(stats)} bundle(s))")
-    axes[1].hist(disp, bins=30, color="0.4", label="all frames")
-    mb = [s.max_baseline_mm for s in stats]
-    for v in mb:
-        axes[1].axvline(v, color="tab:red", lw=0.8, alpha=0.6)
-    axes[1].axvline(float(np.median(mb)), color="tab:red", lw=2,
-                    label=f"median max baseline {np.median(mb):.2f} mm")
-    axes[1].set_xlabel("displacement from frame 0 [mm]")
-    axes[1].set_ylabel("frames")
-    axes[1].legend(fontsize=8)
-    axes[1].set_title("distribution of displacements (red: per-bundle max)")
-    save(fig, "shake_distribution.png")
+    _draw_position_histogram(fig, axes[0], xy, len(stats), lim)
+    _draw_displacement_histogram(axes[1], disp, [s.max_baseline_mm for s in stats])
+    return fig
 
-    # Rotation.
-    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-    for s, c in zip(stats, colors):
-        ax.plot(s.timestamps, s.rotation_deg, color=c, lw=1, label=s.name)
-    ax.set_xlabel("time since frame 0 [s]")
-    ax.set_ylabel("rotation relative to frame 0 [deg]")
-    ax.set_title("rotation magnitude over time")
-    if len(stats) <= 10:
-        ax.legend(fontsize=7)
-    save(fig, "shake_rotation.png")
 
-    # Disparity.
+def _draw_position_histogram(fig: Figure, ax: Axes, xy_mm: np.ndarray, num_bundles: int,
+                             lim: float) -> None:
+    """Panel: 2-D histogram of in-plane camera positions, with a colour bar.
+
+    Parameters
+    ----------
+    fig : Figure
+        The figure that holds ``ax`` (the colour bar goes next to it).
+    ax : Axes
+    xy_mm : (M, 2) float64
+        In-plane camera centres of all M frames, mm (reference x right, y down).
+    num_bundles : int
+        For the title.
+    lim : float
+        Half-width of the histogram's window, mm.
+    """
+    # cmin=1 leaves empty bins blank instead of painting them the lowest colour.
+    hb = ax.hist2d(xy_mm[:, 0], xy_mm[:, 1], bins=40, range=[[-lim, lim], [-lim, lim]],
+                   cmap="viridis", cmin=1)
+    fig.colorbar(hb[3], ax=ax, label="frames")
+    ax.set_ylim(lim, -lim)  # image y points down
+    ax.set_aspect("equal")
+    ax.set_xlabel("camera x relative to frame 0 [mm]")
+    ax.set_ylabel("camera y relative to frame 0 [mm]")
+    ax.set_title(f"positions of all frames ({num_bundles} bundle(s))")
+
+
+def _draw_displacement_histogram(ax: Axes, disp_mm: np.ndarray,
+                                 max_baselines_mm: list[float]) -> None:
+    """Panel: histogram of displacements from frame 0, with each bundle's largest
+    (thin red lines) and their median (thick red line).
+
+    Parameters
+    ----------
+    ax : Axes
+    disp_mm : (M,) float64
+        Distance of every frame's camera centre from its bundle's frame 0, mm.
+    max_baselines_mm : list of float
+        Largest displacement of each bundle, mm.
+    """
+    ax.hist(disp_mm, bins=30, color="0.4", label="all frames")
+    for v in max_baselines_mm:
+        ax.axvline(v, color="tab:red", lw=0.8, alpha=0.6)
+    ax.axvline(float(np.median(max_baselines_mm)), color="tab:red", lw=2,
+               label=f"median max baseline {np.median(max_baselines_mm):.2f} mm")
+    ax.set_xlabel("displacement from frame 0 [mm]")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    ax.set_title("distribution of displacements (red: per-bundle max)")
+
+
+def _draw_rotation(stats: list[ShakeStats], colors: np.ndarray) -> Figure:
+    """Figure: each bundle's rotation angle relative to frame 0 (deg) against time."""
+    return _draw_over_time(stats, colors, [s.rotation_deg for s in stats],
+                           "rotation relative to frame 0 [deg]", "rotation magnitude over time")
+
+
+def _draw_disparity(stats: list[ShakeStats], colors: np.ndarray, depth_m: float) -> Figure:
+    """Figure: each bundle's expected disparity ``f b_inplane / z`` (px) at
+    ``depth_m`` against time."""
+    return _draw_over_time(stats, colors, [s.disparity_px(depth_m) for s in stats],
+                           f"expected disparity at {depth_m:g} m [px]",
+                           "f * b_inplane / z relative to frame 0")
+
+
+def _draw_over_time(stats: list[ShakeStats], colors: np.ndarray, values: list[np.ndarray],
+                    ylabel: str, title: str) -> Figure:
+    """Figure: one curve per bundle of a per-frame quantity against time.
+
+    Parameters
+    ----------
+    stats : list of ShakeStats
+        Give the timestamps (s since frame 0) and the legend labels.
+    colors : (S, 4) float64
+        RGBA colour of each of the S bundles.
+    values : list of (N_i,) float64
+        The quantity, one value per frame of each bundle.
+    ylabel, title : str
+    """
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-    for s, c in zip(stats, colors):
-        ax.plot(s.timestamps, s.disparity_px(depth_m), color=c, lw=1, label=s.name)
+    for s, c, v in zip(stats, colors, values):
+        ax.plot(s.timestamps, v, color=c, lw=1, label=s.name)
     ax.set_xlabel("time since frame 0 [s]")
-    ax.set_ylabel(f"expected disparity at {depth_m:g} m [px]")
-    ax.set_title("f * b_inplane / z relative to frame 0")
-    if len(stats) <= 10:
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if len(stats) <= 10:  # beyond that the legend would hide the curves
         ax.legend(fontsize=7)
-    save(fig, "shake_disparity.png")
-    return paths
+    return fig

@@ -425,101 +425,133 @@ class NeuralConfig:
 
     def validate(self) -> NeuralConfig:
         """Check every value; raise :class:`ConfigError` naming the first bad key."""
-        m, c, t, r, q = self.model, self.confidence, self.train, self.runtime, self.recon
-        _int(m.num_freqs, "model.num_freqs", 0, 20)
-        _bool(m.include_input, "model.include_input")
-        _bool(m.use_rgb, "model.use_rgb")
-        _choice(m.rgb_source, "model.rgb_source", ("query", "reference"))
-        _int(m.hidden_width, "model.hidden_width", 1, 8192)
-        _int(m.hidden_layers, "model.hidden_layers", 0, 64)
-        _bool(m.use_offsets, "model.use_offsets")
-        _bool(m.pe_pi, "model.pe_pi")
-        _choice(m.coord_norm, "model.coord_norm", ("wh", "code"))
-        _choice(m.bias_init, "model.bias_init", ("zero", "default"))
-        if not m.include_input and m.num_freqs == 0 and not m.use_rgb:
-            raise ConfigError("model: the MLP has no input (num_freqs = 0, no raw input, no RGB)")
-        _choice(c.init, "confidence.init", ("texture", "constant"))
-        _num(c.eps, "confidence.eps", 0.0, None)
-        _num(c.scale, "confidence.scale", 0.0, None, strict_low=True)
-        _int(c.pool, "confidence.pool", 1, 64)
-        _odd(c.blur_taps, "confidence.blur_taps")
-        _num(c.blur_sigma, "confidence.blur_sigma", 0.0, None, strict_low=True)
-        _int(c.median_size, "confidence.median_size", 0, 31)
-        if c.median_size > 1 and c.median_size % 2 == 0:
-            raise ConfigError(f"confidence.median_size: must be odd (or 0 = off), got {c.median_size}")
-        _bool(c.learnable, "confidence.learnable")
-        _choice(c.median_padding, "confidence.median_padding", ("reflect", "zero"))
-        _choice(c.sample, "confidence.sample", ("point", "patch"))
-        _choice(c.init_borders, "confidence.init_borders", ("reflect", "valid"))
-        _bool(c.pool_scaling, "confidence.pool_scaling")
-        _int(t.epochs, "train.epochs", 0, 100000)
-        _num(t.lr, "train.lr", 0.0, 1.0, strict_low=True)
-        _num(t.lr_decay, "train.lr_decay", 0.0, 1.0, strict_low=True)
-        _int(t.num_samples, "train.num_samples", 1, 1 << 22)
-        _odd(t.patch_size, "train.patch_size")
-        if t.patch_sigma is not None:
-            _num(t.patch_sigma, "train.patch_sigma", 0.0, None, strict_low=True)
-        _num(t.alpha, "train.alpha", 0.0, None)
-        _num(t.jitter_px, "train.jitter_px", 0.0, None)
-        _num(t.min_depth, "train.min_depth", 0.0, None, strict_low=True)
-        if t.margin is not None:
-            _num(t.margin, "train.margin", 0.0, None)
-        _choice(t.offset_direction, "train.offset_direction", ("ray", "z"))
-        _bool(t.shuffle, "train.shuffle")
-        _int(t.downscale, "train.downscale", 1, 16)
-        _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
-        _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
-        _choice(t.support, "train.support", ("fixed", "adaptive"))
-        _choice(t.windows, "train.windows", ("centred", "shiftable"))
-        _choice(t.robust, "train.robust", ("none", "cauchy"))
-        _num(t.robust_scale, "train.robust_scale", 0.0, None, strict_low=True)
-        if t.support_colour_scale is not None:
-            _num(t.support_colour_scale, "train.support_colour_scale", 0.0, None,
-                 strict_low=True)
-        _choice(t.out_of_bounds, "train.out_of_bounds", ("drop", "zero"))
-        _choice(t.sample_region, "train.sample_region", ("inside", "code"))
-        _choice(t.refined_intrinsics, "train.refined_intrinsics", ("own", "code"))
-        _bool(t.refine_poses, "train.refine_poses")
-        _num(t.pose_sigma_t_mm, "train.pose_sigma_t_mm", 0.0, None)
-        _num(t.pose_sigma_t_frac, "train.pose_sigma_t_frac", 0.0, None)
-        if t.pose_sigma_t_mm == 0 and t.pose_sigma_t_frac == 0:
-            raise ConfigError("train.pose_sigma_t_mm: the translation prior needs a "
-                              "positive sigma (pose_sigma_t_mm or pose_sigma_t_frac)")
-        _num(t.pose_sigma_rot_deg, "train.pose_sigma_rot_deg", 0.0, None, strict_low=True)
-        _num(t.pose_lr, "train.pose_lr", 0.0, 10.0, strict_low=True)
-        _num(t.pose_noise_px, "train.pose_noise_px", 0.0, None, strict_low=True)
-        _int(t.pose_warmup_epochs, "train.pose_warmup_epochs", 0, 100000)
-        _bool(t.rolling_shutter, "train.rolling_shutter")
-        _num(t.readout_ms, "train.readout_ms", 0.0, 1000.0)
-        _choice(t.readout_axis, "train.readout_axis", ("u_desc", "u_asc", "v_asc", "v_desc"))
-        _choice(t.pose_line, "train.pose_line", ("middle", "first"))
-        _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
-        _choice(t.pose_gauge, "train.pose_gauge", ("scale", "scale_gamma"))
-        _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
-        _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
-        _choice(t.lidar_weight, "train.lidar_weight", ("alpha", "measured"))
-        _num(t.lidar_weight_start, "train.lidar_weight_start", 0.0, 1.0)
-        _choice(t.lidar_floor, "train.lidar_floor", ("alpha", "blur_scaled"))
-        _int(t.lidar_noise_trend_degree, "train.lidar_noise_trend_degree", 0, 2)
-        if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
-            raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
-                              "path's scale by it; it must be positive with pose_scale_gauge")
-        _choice(q.grid, "recon.grid", ("pixels", "notebook"))
-        _int(q.rows, "recon.rows", 2, 1 << 15)
-        _int(q.cols, "recon.cols", 2, 1 << 15)
-        _bool(q.jitter, "recon.jitter")
-        _choice(r.device, "runtime.device", ("auto", "cpu", "cuda"))
-        _int(r.recon_chunk, "runtime.recon_chunk", 1, 1 << 24)
-        _int(r.checkpoint_every, "runtime.checkpoint_every", 1, 100000)
-        _bool(r.log_csv, "runtime.log_csv")
-        _bool(r.deterministic, "runtime.deterministic")
-        _int(r.num_threads, "runtime.num_threads", 0, 256)
+        _validate_model(self.model)
+        _validate_confidence(self.confidence)
+        _validate_train_loss(self.train)
+        _validate_train_poses_and_lidar(self.train)
+        _validate_recon(self.recon)
+        _validate_runtime(self.runtime)
         return self
 
     @property
     def patch_margin(self) -> float:
         t = self.train
         return (t.patch_size - 1) / 2.0 if t.margin is None else float(t.margin)
+
+
+# ---------------------------------------------------------------- section checks
+def _validate_model(m: ModelConfig) -> None:
+    """``model.*`` (the checks of every section run in a fixed order, so the first bad
+    key is the one reported)."""
+    _int(m.num_freqs, "model.num_freqs", 0, 20)
+    _bool(m.include_input, "model.include_input")
+    _bool(m.use_rgb, "model.use_rgb")
+    _choice(m.rgb_source, "model.rgb_source", ("query", "reference"))
+    _int(m.hidden_width, "model.hidden_width", 1, 8192)
+    _int(m.hidden_layers, "model.hidden_layers", 0, 64)
+    _bool(m.use_offsets, "model.use_offsets")
+    _bool(m.pe_pi, "model.pe_pi")
+    _choice(m.coord_norm, "model.coord_norm", ("wh", "code"))
+    _choice(m.bias_init, "model.bias_init", ("zero", "default"))
+    if not m.include_input and m.num_freqs == 0 and not m.use_rgb:
+        raise ConfigError("model: the MLP has no input (num_freqs = 0, no raw input, no RGB)")
+
+
+def _validate_confidence(c: ConfidenceConfig) -> None:
+    """``confidence.*``."""
+    _choice(c.init, "confidence.init", ("texture", "constant"))
+    _num(c.eps, "confidence.eps", 0.0, None)
+    _num(c.scale, "confidence.scale", 0.0, None, strict_low=True)
+    _int(c.pool, "confidence.pool", 1, 64)
+    _odd(c.blur_taps, "confidence.blur_taps")
+    _num(c.blur_sigma, "confidence.blur_sigma", 0.0, None, strict_low=True)
+    _int(c.median_size, "confidence.median_size", 0, 31)
+    if c.median_size > 1 and c.median_size % 2 == 0:
+        raise ConfigError(f"confidence.median_size: must be odd (or 0 = off), got {c.median_size}")
+    _bool(c.learnable, "confidence.learnable")
+    _choice(c.median_padding, "confidence.median_padding", ("reflect", "zero"))
+    _choice(c.sample, "confidence.sample", ("point", "patch"))
+    _choice(c.init_borders, "confidence.init_borders", ("reflect", "valid"))
+    _bool(c.pool_scaling, "confidence.pool_scaling")
+
+
+def _validate_train_loss(t: TrainConfig) -> None:
+    """``train.*`` of the schedule, the samples and the patch loss."""
+    _int(t.epochs, "train.epochs", 0, 100000)
+    _num(t.lr, "train.lr", 0.0, 1.0, strict_low=True)
+    _num(t.lr_decay, "train.lr_decay", 0.0, 1.0, strict_low=True)
+    _int(t.num_samples, "train.num_samples", 1, 1 << 22)
+    _odd(t.patch_size, "train.patch_size")
+    if t.patch_sigma is not None:
+        _num(t.patch_sigma, "train.patch_sigma", 0.0, None, strict_low=True)
+    _num(t.alpha, "train.alpha", 0.0, None)
+    _num(t.jitter_px, "train.jitter_px", 0.0, None)
+    _num(t.min_depth, "train.min_depth", 0.0, None, strict_low=True)
+    if t.margin is not None:
+        _num(t.margin, "train.margin", 0.0, None)
+    _choice(t.offset_direction, "train.offset_direction", ("ray", "z"))
+    _bool(t.shuffle, "train.shuffle")
+    _int(t.downscale, "train.downscale", 1, 16)
+    _choice(t.lidar_init, "train.lidar_init", ("lidar", "constant_1m"))
+    _choice(t.loss_weights, "train.loss_weights", ("gaussian", "uniform"))
+    _choice(t.support, "train.support", ("fixed", "adaptive"))
+    _choice(t.windows, "train.windows", ("centred", "shiftable"))
+    _choice(t.robust, "train.robust", ("none", "cauchy"))
+    _num(t.robust_scale, "train.robust_scale", 0.0, None, strict_low=True)
+    if t.support_colour_scale is not None:
+        _num(t.support_colour_scale, "train.support_colour_scale", 0.0, None,
+             strict_low=True)
+    _choice(t.out_of_bounds, "train.out_of_bounds", ("drop", "zero"))
+    _choice(t.sample_region, "train.sample_region", ("inside", "code"))
+    _choice(t.refined_intrinsics, "train.refined_intrinsics", ("own", "code"))
+
+
+def _validate_train_poses_and_lidar(t: TrainConfig) -> None:
+    """``train.*`` of pose refinement, rolling shutter, the scale gauge and the
+    measured LiDAR weight."""
+    _bool(t.refine_poses, "train.refine_poses")
+    _num(t.pose_sigma_t_mm, "train.pose_sigma_t_mm", 0.0, None)
+    _num(t.pose_sigma_t_frac, "train.pose_sigma_t_frac", 0.0, None)
+    if t.pose_sigma_t_mm == 0 and t.pose_sigma_t_frac == 0:
+        raise ConfigError("train.pose_sigma_t_mm: the translation prior needs a "
+                          "positive sigma (pose_sigma_t_mm or pose_sigma_t_frac)")
+    _num(t.pose_sigma_rot_deg, "train.pose_sigma_rot_deg", 0.0, None, strict_low=True)
+    _num(t.pose_lr, "train.pose_lr", 0.0, 10.0, strict_low=True)
+    _num(t.pose_noise_px, "train.pose_noise_px", 0.0, None, strict_low=True)
+    _int(t.pose_warmup_epochs, "train.pose_warmup_epochs", 0, 100000)
+    _bool(t.rolling_shutter, "train.rolling_shutter")
+    _num(t.readout_ms, "train.readout_ms", 0.0, 1000.0)
+    _choice(t.readout_axis, "train.readout_axis", ("u_desc", "u_asc", "v_asc", "v_desc"))
+    _choice(t.pose_line, "train.pose_line", ("middle", "first"))
+    _bool(t.pose_scale_gauge, "train.pose_scale_gauge")
+    _choice(t.pose_gauge, "train.pose_gauge", ("scale", "scale_gamma"))
+    _num(t.lidar_scale_sigma, "train.lidar_scale_sigma", 0.0, None, strict_low=True)
+    _int(t.gauge_pixels, "train.gauge_pixels", 16, 10_000_000)
+    _choice(t.lidar_weight, "train.lidar_weight", ("alpha", "measured"))
+    _num(t.lidar_weight_start, "train.lidar_weight_start", 0.0, 1.0)
+    _choice(t.lidar_floor, "train.lidar_floor", ("alpha", "blur_scaled"))
+    _int(t.lidar_noise_trend_degree, "train.lidar_noise_trend_degree", 0, 2)
+    if t.refine_poses and t.pose_scale_gauge and t.pose_sigma_t_frac == 0:
+        raise ConfigError("train.pose_sigma_t_frac: the scale gauge weighs the stored "
+                          "path's scale by it; it must be positive with pose_scale_gauge")
+
+
+def _validate_recon(q: ReconConfig) -> None:
+    """``recon.*``."""
+    _choice(q.grid, "recon.grid", ("pixels", "notebook"))
+    _int(q.rows, "recon.rows", 2, 1 << 15)
+    _int(q.cols, "recon.cols", 2, 1 << 15)
+    _bool(q.jitter, "recon.jitter")
+
+
+def _validate_runtime(r: RuntimeConfig) -> None:
+    """``runtime.*``."""
+    _choice(r.device, "runtime.device", ("auto", "cpu", "cuda"))
+    _int(r.recon_chunk, "runtime.recon_chunk", 1, 1 << 24)
+    _int(r.checkpoint_every, "runtime.checkpoint_every", 1, 100000)
+    _bool(r.log_csv, "runtime.log_csv")
+    _bool(r.deterministic, "runtime.deterministic")
+    _int(r.num_threads, "runtime.num_threads", 0, 256)
 
 
 # ---------------------------------------------------------------- validators

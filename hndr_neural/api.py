@@ -79,7 +79,11 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
     -------
     DepthResult
         ``depth`` (H, W) metres, ``confidence`` = normalised ``relu(C)``,
-        ``method="neural"``; ``extras`` holds the offset map, ``z_avg`` and, with
+        ``method="neural"``; ``config`` the resolved config plus the run's facts
+        (device, epochs run, final losses, ``lidar_likelihood``: the measured LiDAR
+        weight's inputs as
+        :meth:`hndr_neural.lidar_likelihood.LidarLikelihood.state`, or None);
+        ``extras`` holds the offset map, ``z_avg`` and, with
         ``train.refine_poses``, ``DepthResult.T_qry_from_ref``: (num_frames, 4, 4) float64,
         OpenCV axes, every bundle frame's relative pose to the reference as used
         (the learned ``exp(xi) @ T`` for the trained frames, the stored pose for
@@ -108,6 +112,10 @@ def refine_neural(bundle: Bundle, request: RefineRequest | None = None) -> Depth
         "seed": request.seed,
         "final_photometric_loss": last.get("photometric"),
         "final_lidar_loss": last.get("lidar"),
+        # what train.lidar_weight = "measured" measured (sigma_L, alpha', rho, ...),
+        # so an output file says which LiDAR weight made it; None: alpha throughout
+        "lidar_likelihood": (None if trainer.lidar_likelihood is None
+                             else trainer.lidar_likelihood.state()),
     })
     extras = {"offset": offset, "z_avg": z0}
     T_out = None

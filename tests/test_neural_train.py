@@ -121,6 +121,7 @@ def test_few_epochs_reduce_photometric_error(parallax_bundle):
     pe1 = photometric_error(b, res.depth).mae
     assert pe1 < 0.95 * pe0
     assert res.config["epochs_run"] == 6
+    assert res.config["lidar_likelihood"] is None      # alpha throughout
 
 
 def test_mlp_lowers_ground_truth_error_below_z_avg(parallax_bundle):
@@ -135,6 +136,11 @@ def test_mlp_lowers_ground_truth_error_below_z_avg(parallax_bundle):
                                          overrides={**FAST, "epochs": 20}))
     e1 = float(np.abs(res.depth - b.gt_depth).mean())
     assert e1 < 0.6 * e0, (e1, e0)   # measured 0.43 (centred windows: 0.69)
+    # quick's measured LiDAR weight is recorded with the result (and in its file)
+    lik = res.config["lidar_likelihood"]
+    assert set(lik) >= {"sigma_l_m", "sigma_e2", "rho", "q_eff", "alpha_flat"}
+    assert lik["sigma_l_m"] > 0 and 0.0 <= lik["rho"] <= 1.0
+    assert json.loads(json.dumps(res.config))["lidar_likelihood"] == lik
 
 
 def test_resume_matches_uninterrupted_run(small_bundle, tmp_path):

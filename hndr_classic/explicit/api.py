@@ -470,8 +470,7 @@ def _pose_round(run: _Run, problem: LevelProblem, lv: int, z: np.ndarray, indice
     run.poses.renormalise_path_scale(scale_before)
     run.poses.update_shared_correction()
     _readout_round(run, pp, lv, z, var, indices, velocities=True)
-    problem.frames = run.poses.geometries(run.plan.qry, lv)
-    problem._rays.clear()  # the rays K_q R K_r^-1 x depend on the rotations
+    _refresh_frames(run, problem, lv)
     run.pose_log.append({"level": lv, "shape": list(problem.shape),
                          "seconds": time.perf_counter() - t0})
     run.timings["pose_seconds"] += time.perf_counter() - t0
@@ -505,8 +504,7 @@ def _gauge(run: _Run, problem: LevelProblem, lv: int, state: LevelState) -> Leve
             problem.z_lidar = base
         state.base = base
     state.dz = (z_new - state.base) / state.c
-    problem.frames = run.poses.geometries(run.plan.qry, lv)
-    problem._rays.clear()
+    _refresh_frames(run, problem, lv)
     return state
 
 

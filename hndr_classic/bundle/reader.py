@@ -390,13 +390,9 @@ def _read_infos(reader: NpzReader, name: str, num_frames: int) -> list[FrameInfo
         raise BundleError(
             f"num_frames: says {num_frames} but the file holds {n_info} info_i entries"
         )
-    infos = []
-    for i in range(num_frames):
-        key = f"info_{i}"
-        if key not in reader:
-            raise BundleError(f"{key}: missing from {name}")
-        infos.append(parse_info(reader.pickled_object(key), key))
-    return infos
+    # every info_i is present: the first loop checked each
+    return [parse_info(reader.pickled_object(f"info_{i}"), f"info_{i}")
+            for i in range(num_frames)]
 
 
 def _check_frame_headers(

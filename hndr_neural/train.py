@@ -596,21 +596,18 @@ class _StepCameras:
 class _ReferenceSamples:
     """A step's samples carried from the query pixel to the reference camera.
 
-    All (M,) or (M, ...) tensors: the query pixel ``u, v`` and its phone depth
-    ``z_q``; the point in the reference camera ``points_r`` (M, 3), its pixel
-    ``u_r, v_r``, depth ``z_r`` and line time ``tau_r`` (rolling model only); the
+    All (M,) or (M, ...) tensors: the query pixel's phone depth ``z_q``; the point in
+    the reference camera ``points_r`` (M, 3), its pixel ``u_r, v_r``, depth ``z_r``
+    and line time ``tau_r`` (rolling model only); the
     reference patch (M, K*K, 3) with its validity; the zero-padded window shared
     with the confidence patch (``train.out_of_bounds = "zero"`` only); the rays of
     ``train.offset_direction = "ray"``; and the MLP's inputs (M, 3) and colour (M, 3).
     """
 
-    u: torch.Tensor
-    v: torch.Tensor
     z_q: torch.Tensor
     points_r: torch.Tensor
     u_r: torch.Tensor
     v_r: torch.Tensor
-    z_r: torch.Tensor
     tau_r: torch.Tensor | None
     patch_r: torch.Tensor
     valid_r: torch.Tensor
@@ -618,6 +615,11 @@ class _ReferenceSamples:
     rays: torch.Tensor | None
     inputs: torch.Tensor
     rgb: torch.Tensor
+
+    @property
+    def z_r(self) -> torch.Tensor:
+        """(M,) depth of ``points_r`` in the reference camera."""
+        return self.points_r[:, 2]
 
 
 def _step_cameras(model: DepthModel, data: FrameData, row: int,
@@ -680,8 +682,8 @@ def _reference_samples(data: FrameData, row: int, cfg: NeuralConfig, cams: _Step
     un, vn = normalise_pixels(u_r + jitter[0], v_r + jitter[1], data.shape,
                               cfg.model.coord_norm)
     inputs = torch.stack([un, vn, points_r[:, 2]], dim=-1)
-    return _ReferenceSamples(u, v, z_q, points_r, u_r, v_r, points_r[:, 2], tau_r,
-                             patch_r, valid_r, window_r, rays, inputs, rgb / 255.0)
+    return _ReferenceSamples(z_q, points_r, u_r, v_r, tau_r, patch_r, valid_r, window_r,
+                             rays, inputs, rgb / 255.0)
 
 
 def _refined_points_in_query(model: DepthModel, cfg: NeuralConfig, cams: _StepCameras,

@@ -131,9 +131,11 @@ def test_corrected_images_are_what_get_image_returns(jittered):
 def test_solver_with_exposure_jitter_matches_one_exposure(tmp_path):
     """3 % per-frame exposure jitter (realistic tracking error, 12 frames, relief
     seed 23): trusting brightness constancy on the raw images takes the refined
-    depth off (the gain reads as a zoom to the pose step: 4.6 mm against 2.9 since
-    stop 29; over twice 2.9 before it, when the final solve took the smooth error
-    this leaves for the phone depth's and weighed the LiDAR less); the
+    depth off (the gain reads as a zoom to the pose step: 3.30 mm against 2.96 since
+    stop 31, when the scale gauge began to trust the LiDAR's level more and took back
+    most of the depth level the zoom had moved; 4.6 against 2.9 at stop 29, over twice
+    2.9 before it, when the final solve took the smooth error this leaves for the
+    phone depth's and weighed the LiDAR less); the
     affine model gives the depth of the same bundle rendered at one exposure, and
     so does the pose step's high-pass without it."""
     from hndr_classic.explicit.api import refine_classic
@@ -157,7 +159,7 @@ def test_solver_with_exposure_jitter_matches_one_exposure(tmp_path):
     print({"clean": m_clean, "affine": m_aff, "none (raw pose images)": m_none_raw,
            "none": m_none})
     assert m_aff < 1.05 * m_clean
-    assert m_none_raw > 1.4 * m_aff
+    assert m_none_raw > 1.08 * m_aff
     assert m_none < 1.1 * m_clean
 
 

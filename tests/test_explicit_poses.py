@@ -195,6 +195,38 @@ def test_split_gauge_is_the_map_of_its_three_terms():
     assert abs(u2) < 2e-3
 
 
+@pytest.mark.parametrize("a_sigma", [0.008, float("inf")])
+def test_gauge_path_share_is_the_level_derivative_and_does_not_compound(a_sigma):
+    # the share is d(u + v) / d log_s_path of split_gauge (a linear map): a
+    # central difference of the MAP itself
+    base = (0.03, 0.01, -0.004, 0.003, 0.03, a_sigma)
+    h = 1e-4
+    hi = P.split_gauge(base[0], base[1] + h, *base[2:])
+    lo = P.split_gauge(base[0], base[1] - h, *base[2:])
+    fd = (sum(hi) - sum(lo)) / (2 * h)
+    assert P.gauge_path_share(0.003, 0.03, a_sigma) == pytest.approx(fd, rel=1e-6)
+    if not np.isfinite(a_sigma):
+        assert P.gauge_path_share(0.01, 0.03, a_sigma) == pytest.approx(0.1, rel=1e-12)
+    # applied twice at the same state, the gauge moves nothing the second time:
+    # its path prior is centred on the stored path each time, so the path's share
+    # of the level does not shrink with the number of applications
+    z_l = np.full((20, 20), 0.5)
+    T = np.eye(4)
+    T[:3, 3] = [3e-3, 1e-3, 0]
+    ps = P.PoseSet({1: P.FramePose(1, T.copy(), T.copy(), P.PosePrior(np.radians(0.01), 2e-4))},
+                   [np.eye(3)], {1: [np.eye(3)]})
+    z = 1.02 * z_l
+    g1, _ = P.fix_scale(ps, z, z_l, np.ones_like(z), 0.003, 0.03)
+    g2, _ = P.fix_scale(ps, z / g1, z_l, np.ones_like(z), 0.003, 0.03)
+    assert g1 != pytest.approx(1.0, abs=1e-3)
+    assert g2 == pytest.approx(1.0, abs=1e-12)
+    # the level keeps the path's share of the disagreement: log(1.02) of the depth's
+    # excess over the LiDAR at the stored path, w_p / (w_p + w_l) of it stays
+    share = P.gauge_path_share(0.003, 0.03, float("inf"))
+    assert np.log(1.02 / g1) == pytest.approx(share * np.log(1.02), rel=1e-9)
+    assert ps.scale_history[-1]["path_share"] == pytest.approx(share, rel=1e-12)
+
+
 def test_refining_poses_beats_trusting_them(relief_tracked):
     b = relief_tracked
     T_true = relative_poses(b.gt_T_cam_from_world)

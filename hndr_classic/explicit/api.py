@@ -1130,9 +1130,8 @@ def _uncertainty(run: _Run, state: LevelState):
             # one LiDAR error is shared by the pixels of its blur footprint
             s_.pixels_per_cell = _footprint_pixels(run, s_.H.size)
     if cfg.refine_poses and run.poses.scale_history:
-        # each application of the gauge leaves the stored path this share of the scale
-        wl, wp = cfg.lidar_scale_sigma ** -2, cfg.pose_sigma_rel ** -2
-        path_weight = (wp / (wl + wp)) ** len(run.poses.scale_history)
+        # the share of the stored path's scale error the gauge left in the depth level
+        path_weight = run.poses.scale_history[-1]["path_share"]
     else:
         path_weight = 1.0
     return unc.estimate_depth_uncertainty(

@@ -267,9 +267,17 @@ class ClassicConfig:
         field is the phone depth's error and counts in ``sigma_L``
         (:func:`~hndr_classic.explicit.uncertainty.lidar_noise_var`).
     lidar_scale_sigma : float
-        Relative standard deviation of the LiDAR's global scale (the scale gauge
-        weighs it against ``pose_sigma_rel``; 1 % is an assumed accuracy class of
-        phone time-of-flight depth at tabletop range, not measured here).
+        Relative standard deviation of the phone depth's global level (the scale
+        gauge weighs it against ``pose_sigma_rel``, the stored path's). Nothing in a
+        bundle measures it; 0.3 % is a decision under a stated range, not a fit: a
+        direct time-of-flight sensor has no scale error of its own (a clock error is
+        ppm), its level error is a ranging offset, taken as 0.4-4 mm at tabletop range
+        (0.1-1 % at 0.4 m). The gauge keeps the share ``w = sigma_L^2 / (sigma_L^2 +
+        sigma_P^2)`` of the stored path's error, and the geometric mean of the range
+        (0.32 %) minimises the worst excess of the level's mean squared error over the
+        best weight across it: at most 1.09 x, where 1 % (the default before stop 31)
+        costs 9.8 x when the LiDAR is at 0.1 % (docs/explicit-solver.md, "The LiDAR's
+        weight in the gauge"). Set it to a device's figure where one is known.
     pose_gauge : str
         ``"scale_gamma"``: the gauge splits the LiDAR's disagreement between the
         path scale and the inverse-depth / rotation mode
@@ -430,7 +438,7 @@ class ClassicConfig:
     brightness: str = "affine"
     lidar_weight_final: str = "measured"
     final_iterations: int = 2
-    lidar_scale_sigma: float = 0.01
+    lidar_scale_sigma: float = 0.003
     pose_gauge: str = "scale_gamma"
     uncertainty: bool = True
     uncertainty_samples: int = 32

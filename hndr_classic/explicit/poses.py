@@ -665,6 +665,34 @@ def split_gauge(log_s_lidar: float, log_s_path: float, a_now: float, lidar_sigma
     return float(u), float(v)
 
 
+def gauge_path_share(lidar_sigma: float, path_sigma: float, a_sigma: float) -> float:
+    """How much of the stored path's scale error the gauge leaves in the depth level.
+
+    :func:`split_gauge` is linear in its inputs; the depth level it sets moves by
+    ``u + v``, and ``d(u + v) / d log_s_path`` is the stored path's share of it:
+    ``w_p w_a / (w_p w_a + w_p w_l + w_a w_l)`` (``w = sigma^-2``), which is
+    ``w_p / (w_p + w_l)`` for the scale-only gauge (``a_sigma = inf``). The gauge's
+    path prior is centred on the stored path at every application, so applying it
+    again at the same state moves nothing (``u = v = 0``): the share is this, however
+    often the gauge runs, not a power of it.
+
+    Parameters
+    ----------
+    lidar_sigma, path_sigma, a_sigma : float
+        As for :func:`split_gauge`.
+
+    Returns
+    -------
+    share : float
+        In [0, 1].
+    """
+    wl, wp = lidar_sigma ** -2, path_sigma ** -2
+    if not np.isfinite(a_sigma):
+        return float(wp / (wp + wl))
+    wa = a_sigma ** -2
+    return float(wp * wa / (wp * wa + wp * wl + wa * wl))
+
+
 def mode_reference_depth(z: np.ndarray, weight: np.ndarray) -> float:
     """The depth (metres) at which the gauge states the inverse-depth mode as a
     relative depth: the median over pixels whose depth the photometry sets
@@ -703,5 +731,7 @@ def fix_scale(poses: PoseSet, z: np.ndarray, z_lidar: np.ndarray, weight: np.nda
     if dgamma:
         apply_gamma(poses, dgamma)
     poses.scale_history.append({"lidar": s_l, "path": s_p, "applied": g,
-                                "gamma_before": gamma, "dgamma": dgamma})
+                                "gamma_before": gamma, "dgamma": dgamma,
+                                "path_share": gauge_path_share(lidar_sigma, path_sigma,
+                                                               sigma_gamma * z_med)})
     return g, dgamma

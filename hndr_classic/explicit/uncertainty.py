@@ -171,8 +171,9 @@ def scale_log_sigma(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray, n_cel
     ``1.2533 * 1.4826 * MAD / sqrt(n)``; votes within one LiDAR depth pixel share
     its error, so ``n`` is the number of depth-grid cells that vote (the image
     pixels voting times ``n_cells`` / image pixels). The stored path keeps weight
-    ``path_weight`` in the final scale (the product of its weight over the gauge's
-    applications), with its prior ``path_sigma``; ``lidar_calib_sigma`` is the
+    ``path_weight`` in the final depth level
+    (:func:`~.poses.gauge_path_share`), with its prior ``path_sigma``;
+    ``lidar_calib_sigma`` is the
     LiDAR's own scale error, which no data here can show.
 
     Returns

@@ -253,8 +253,36 @@ def test_report_uncertainty_section(tmp_path):
     assert "within 1/2/3 sigma" in "".join(parts)
 
 
+def test_level_sigma_is_the_gauge_posterior_with_its_own_sigmas():
+    """With the gauge's own sigmas and a vote without scatter, the level's error
+    bar is the posterior of two Gaussian opinions of the level, the phone depth's
+    and the stored path's: ``(sigma_L^-2 + sigma_P^-2)^-1/2``."""
+    from hndr_classic.explicit.config import load_config, uncertainty_level_sigma
+    from hndr_classic.explicit.poses import gauge_path_share
+    from hndr_classic.explicit.uncertainty import scale_log_sigma
+
+    cfg = load_config()
+    assert cfg.uncertainty_lidar_scale_sigma is None
+    s_l = uncertainty_level_sigma(cfg)
+    assert s_l == cfg.lidar_scale_sigma
+    assert uncertainty_level_sigma(load_config(None, {"uncertainty_lidar_scale_sigma": 0})) == 0.0
+    s_p = cfg.pose_sigma_rel
+    z = np.full((40, 40), 0.4)
+    w = gauge_path_share(s_l, s_p, float("inf"))
+    got = scale_log_sigma(z, z.copy(), np.ones_like(z), 400, w, s_p, s_l)
+    assert got == pytest.approx((s_l ** -2 + s_p ** -2) ** -0.5, rel=1e-9)
+    # stored poses trusted (the path alone sets the level): the LiDAR's level
+    # error does not enter, the path's does in full
+    assert scale_log_sigma(z, z.copy(), np.ones_like(z), 400, 1.0, s_p, s_l) == pytest.approx(s_p)
+    # without the LiDAR's level error only the vote's scatter and the path's share stay
+    assert scale_log_sigma(z, z.copy(), np.ones_like(z), 400, w, s_p, 0.0) == pytest.approx(w * s_p)
+
+
 @pytest.mark.parametrize("bad", [{"uncertainty_samples": 0}, {"uncertainty_samples": 10**6},
                                  {"uncertainty_lidar_scale_sigma": -1.0},
+                                 {"uncertainty_lidar_scale_sigma": "0.01"},
+                                 {"uncertainty_lidar_scale_sigma": True},
+                                 {"uncertainty_lidar_scale_sigma": 2.0},
                                  {"uncertainty": "yes"}, {"uncertainty_max_pixels": 3}])
 def test_uncertainty_config_bounds(bad, tmp_path):
     import json

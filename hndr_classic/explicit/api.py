@@ -30,7 +30,8 @@ import numpy as np
 
 from hndr_classic.bundle.reader import Bundle
 from hndr_classic.errors import HndrError
-from hndr_classic.explicit.config import ClassicConfig, lidar_trend_degree, load_config
+from hndr_classic.explicit.config import (ClassicConfig, lidar_trend_degree, load_config,
+                                          uncertainty_level_sigma)
 from hndr_classic.explicit import brightness
 from hndr_classic.explicit import poses as pose_step
 from hndr_classic.explicit.model import DataTerms, LevelProblem
@@ -1138,7 +1139,7 @@ def _uncertainty(run: _Run, state: LevelState):
         z=z, c0=state.c0, fine=fine, coarse=coarse, samples=cfg.uncertainty_samples,
         tol=cfg.cg_tol, maxiter=cfg.cg_maxiter, z_lidar=run.z_lidar(lv),
         lidar_cells=int(run.zlow.size), path_weight=path_weight, path_sigma=cfg.pose_sigma_rel,
-        lidar_calib_sigma=cfg.uncertainty_lidar_scale_sigma, tie=tie,
+        lidar_calib_sigma=uncertainty_level_sigma(cfg), tie=tie,
         mode=_mode_uncertainty(run, z, share))
 
 

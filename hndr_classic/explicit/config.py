@@ -295,12 +295,14 @@ class ClassicConfig:
         The samples are drawn on the finest level with at most this many pixels
         (480x360), their coupling part upsampled to finer levels: on 1920x1440 they
         would cost more than the solve.
-    uncertainty_lidar_scale_sigma : float
-        Relative error of the LiDAR's own global scale added to ``depth_std``
-        (depth-proportional). 0 by default: nothing in a bundle can measure it, so
-        ``depth_std`` covers the statistical error of pinning the scale to the
-        LiDAR and not a calibration error of the LiDAR; set it to the device's
-        accuracy class where one is known.
+    uncertainty_lidar_scale_sigma : float or None
+        Relative error of the phone depth's own level in ``depth_std``
+        (depth-proportional; the gauge's LiDAR share of the level carries it).
+        ``None`` (default since stop 31): ``lidar_scale_sigma``, the figure the scale
+        gauge itself assumes, so the error bar states the level error the depth was
+        given (0.3 %: 1.1 mm at 0.38 m). Nothing in a bundle can measure it; 0 gives
+        the behaviour before, ``depth_std`` without the LiDAR's level error (the
+        statistical error of pinning the scale to the LiDAR only).
     rolling_shutter : bool
         Model the rolling shutter (``hndr_classic/explicit/rolling.py``): every line
         of every frame, the reference included, is projected from its own pose, the
@@ -443,7 +445,7 @@ class ClassicConfig:
     uncertainty: bool = True
     uncertainty_samples: int = 32
     uncertainty_max_pixels: int = 200_000
-    uncertainty_lidar_scale_sigma: float = 0.0
+    uncertainty_lidar_scale_sigma: float | None = None
     rolling_shutter: bool = True
     readout_ms: float = 20.0
     readout_sigma_ms: float = 10.0
@@ -538,7 +540,7 @@ def _coerce(name: str, value, default):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name}: expected a number or null, got {value!r}")
         return float(value)
-    if name in ("search_alpha", "search_window_px"):
+    if name in ("search_alpha", "search_window_px", "uncertainty_lidar_scale_sigma"):
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -584,6 +586,14 @@ def lidar_trend_degree(cfg: ClassicConfig) -> int:
     return 2 if cfg.refine_poses else 0
 
 
+def uncertainty_level_sigma(cfg: ClassicConfig) -> float:
+    """``cfg.uncertainty_lidar_scale_sigma``, its ``None`` resolved to the scale
+    gauge's own ``lidar_scale_sigma``."""
+    if cfg.uncertainty_lidar_scale_sigma is not None:
+        return cfg.uncertainty_lidar_scale_sigma
+    return cfg.lidar_scale_sigma
+
+
 def validate(cfg: ClassicConfig) -> ClassicConfig:
     """Range checks of every field; raises :class:`ConfigError` naming the key."""
     defaults = ClassicConfig()
@@ -607,7 +617,7 @@ def validate(cfg: ClassicConfig) -> ClassicConfig:
             raise ConfigError(f"{key}: must be a positive finite number, got {v}")
     for key in _NONNEG:
         v = getattr(cfg, key)
-        if v is None and key == "search_window_px":
+        if v is None and key in ("search_window_px", "uncertainty_lidar_scale_sigma"):
             continue
         if not (v >= 0 and v != float("inf")):
             raise ConfigError(f"{key}: must be a finite number >= 0, got {v}")

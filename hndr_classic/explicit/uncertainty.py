@@ -173,8 +173,11 @@ def scale_log_sigma(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray, n_cel
     pixels voting times ``n_cells`` / image pixels). The stored path keeps weight
     ``path_weight`` in the final depth level
     (:func:`~.poses.gauge_path_share`), with its prior ``path_sigma``;
-    ``lidar_calib_sigma`` is the
-    LiDAR's own scale error, which no data here can show.
+    ``lidar_calib_sigma`` is the LiDAR's own level error, which no data here can
+    show. The LiDAR's share ``1 - path_weight`` of the level carries both LiDAR
+    terms, so with the gauge's own sigmas the result is the level's posterior
+    standard deviation, ``(sigma_L^-2 + sigma_P^-2)^-1/2`` for the scale-only gauge
+    when the vote's standard error is negligible.
 
     Returns
     -------
@@ -189,8 +192,8 @@ def scale_log_sigma(z: np.ndarray, z_lidar: np.ndarray, share: np.ndarray, n_cel
         mad = float(np.median(np.abs(votes - np.median(votes))))
         n = max(ok.mean() * n_cells, 1.0)
         se = 1.2533 * 1.4826 * mad / np.sqrt(n)
-    return float(np.sqrt(((1.0 - path_weight) * se) ** 2 + (path_weight * path_sigma) ** 2
-                         + lidar_calib_sigma ** 2))
+    return float(np.sqrt((1.0 - path_weight) ** 2 * (se ** 2 + lidar_calib_sigma ** 2)
+                         + (path_weight * path_sigma) ** 2))
 
 
 # ------------------------------------------------------------------ search ties

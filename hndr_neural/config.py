@@ -253,8 +253,12 @@ class TrainConfig:
         without ``refine_poses`` and ``pose_scale_gauge`` (no error: the poses
         ablation turns refinement off under any config).
     lidar_scale_sigma : float
-        Relative std of the LiDAR's global scale in the gauge (1 %, the explicit
-        solver's assumed accuracy class of phone time-of-flight depth).
+        Relative std of the phone depth's global level in the gauge, the explicit
+        solver's figure (0.3 % since stop 31, 1 % before): a time-of-flight ranging
+        offset of 0.1-1 % of the depth, whose geometric mean minimises the worst excess
+        error of the gauge's level against a 3 % stored path
+        (``hndr_classic.explicit.config.ClassicConfig.lidar_scale_sigma``;
+        docs/neural-solver.md, "The LiDAR's weight in the gauge").
     gauge_pixels : int
         Textured reference pixels the gauge queries the model at once per epoch.
     lidar_weight : str
@@ -325,7 +329,7 @@ class TrainConfig:
     pose_line: str = "middle"
     pose_scale_gauge: bool = True
     pose_gauge: str = "scale"
-    lidar_scale_sigma: float = 0.01
+    lidar_scale_sigma: float = 0.003
     gauge_pixels: int = 16384
     lidar_weight: str = "alpha"
     lidar_weight_start: float = 0.5

@@ -208,7 +208,14 @@ def test_two_mode_gauge_moves_a_slid_mode_into_the_path_scale(bundle, mode):
 def test_gauge_restores_a_known_path_scale_error(bundle):
     """Stored path 6 % too short on a small bundle with exact images: with the gauge
     the learned path scale moves most of the way back to 1 / 0.94 and the depth's
-    mean error shrinks; without it the depth follows the short path."""
+    mean error shrinks; without it the depth follows the short path.
+
+    30 epochs since stop 31 (12 before): on this toy the depth's mean error swings by
+    a few millimetres with the schedule while the MLP catches up with the path the
+    gauge moves once per epoch (measured with the gauge's 0.3 % LiDAR weight, gauge
+    on / off, mean error mm: 12 epochs -2.5 / -1.7, 20 -3.0 / -1.0, 24 -2.6, 30 -0.8 /
+    +1.9, 36 -0.1 / +1.9; with the old 1 %: 12 epochs -0.1, 30 -4.0), so a short
+    schedule tests the phase of that swing, not the gauge."""
     z0 = z_avg(bundle)
     gt = bundle.gt_depth
     ok = np.isfinite(gt)
@@ -217,7 +224,7 @@ def test_gauge_restores_a_known_path_scale_error(bundle):
         # the paper's LiDAR weight and plain MSE, to see the gauge alone: with the
         # measured weight the LiDAR pins the depth hard enough that the uncorrected
         # path scale is pushed back too (1.048 against the gauge's 1.044)
-        cfg = load_config("quick", overrides={**FAST, "epochs": 12, "refine_poses": True,
+        cfg = load_config("quick", overrides={**FAST, "epochs": 30, "refine_poses": True,
                                               "pose_scale_gauge": gauge,
                                               "lidar_weight": "alpha", "robust": "none"})
         data = _scaled_path(build_frame_data(bundle, list(range(1, bundle.num_frames)), 1), 0.94)

@@ -205,6 +205,10 @@ def test_gauge_path_share_is_the_level_derivative_and_does_not_compound(a_sigma)
     lo = P.split_gauge(base[0], base[1] - h, *base[2:])
     fd = (sum(hi) - sum(lo)) / (2 * h)
     assert P.gauge_path_share(0.003, 0.03, a_sigma) == pytest.approx(fd, rel=1e-6)
+    # and the closed form of its docstring, derived by hand from the 2x2 MAP
+    wl, wp, wa = 0.003 ** -2, 0.03 ** -2, a_sigma ** -2
+    closed = wp / (wp + wl) if wa == 0 else wp * wa / (wp * wa + wp * wl + wa * wl)
+    assert P.gauge_path_share(0.003, 0.03, a_sigma) == pytest.approx(closed, rel=1e-9)
     if not np.isfinite(a_sigma):
         assert P.gauge_path_share(0.01, 0.03, a_sigma) == pytest.approx(0.1, rel=1e-12)
     # applied twice at the same state, the gauge moves nothing the second time:

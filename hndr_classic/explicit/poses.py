@@ -686,11 +686,9 @@ def gauge_path_share(lidar_sigma: float, path_sigma: float, a_sigma: float) -> f
     share : float
         In [0, 1].
     """
-    wl, wp = lidar_sigma ** -2, path_sigma ** -2
-    if not np.isfinite(a_sigma):
-        return float(wp / (wp + wl))
-    wa = a_sigma ** -2
-    return float(wp * wa / (wp * wa + wp * wl + wa * wl))
+    # split_gauge is linear, so its response to a unit path log-scale is the share
+    u, v = split_gauge(0.0, 1.0, 0.0, lidar_sigma, path_sigma, a_sigma)
+    return u + v
 
 
 def mode_reference_depth(z: np.ndarray, weight: np.ndarray) -> float:
